@@ -1,0 +1,263 @@
+"""HierVLA configuration: every field documented, validated in `__post_init__`.
+
+Defaults follow the paper (arXiv "Toward Hierarchical VLA Models with Continuous Skill Abstraction") and
+LIBERO's conventions: 20 Hz control, 256² side (`agentview`) + wrist cameras, an 8-d state
+(EEF position, axis-angle, 2 gripper joints), 7-d delta-EEF actions in [-1, 1].
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
+from lerobot.optim.optimizers import AdamWConfig
+from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
+
+STAGES = ("skill", "control", "joint")
+SMOLVLM2_500M = "HuggingFaceTB/SmolVLM2-500M-Video-Instruct"
+
+
+@PreTrainedConfig.register_subclass("hiervla")
+@dataclass
+class HierVLAConfig(PreTrainedConfig):
+    # ---------------------------------------------------------------- inputs / outputs
+    n_obs_steps: int = 1  # one observation frame; the recent EEF trajectory comes from the state history
+    # Action chunk predicted by the low level: 10 steps = 0.5 s at LIBERO's 20 Hz (paper: chunk of 10).
+    chunk_size: int = 10
+    # Actions executed per low-level call, 1..chunk_size. Paper's Table II: 1 is its headline setting.
+    n_action_steps: int = 1
+    side_camera_key: str = "observation.images.image"  # LIBERO agentview (the VLM's side view)
+    wrist_camera_key: str = "observation.images.image2"  # LIBERO eye-in-hand (VLM + low level)
+    # First `eef_pose_dims` entries of `observation.state` are the EEF pose (LIBERO: xyz + axis-angle);
+    # the rest are the gripper state (LIBERO: 2 finger joints). Waypoints are (pose, gripper).
+    eef_pose_dims: int = 6
+    normalization_mapping: dict[str, NormalizationMode] = field(
+        default_factory=lambda: {
+            "VISUAL": NormalizationMode.IDENTITY,  # images stay in [0, 1]; each encoder rescales itself
+            "STATE": NormalizationMode.MEAN_STD,
+            "ACTION": NormalizationMode.MEAN_STD,
+        }
+    )
+
+    # ---------------------------------------------------------------- high level (VLM + skill encoder)
+    vlm_model_name: str = SMOLVLM2_500M  # hub id or local folder loadable by AutoModelForImageTextToText
+    # True: pretrained VLM weights are loaded (the paper's setting). False: the architecture is read from
+    # `vlm_model_name`'s config and initialised at random (benchmarks, architecture tests). When a HierVLA
+    # checkpoint is loaded the VLM is always built from config: its weights are in the checkpoint.
+    load_vlm_weights: bool = True
+    # LM layers kept: SmolVLA shows the first half of SmolVLM2's 32 layers carries the features a policy
+    # needs, at half the cost. 0 keeps all layers.
+    num_vlm_layers: int = 16
+    freeze_vision_encoder: bool = True  # SigLIP is 80 % of the VLM's cost; frozen as in SmolVLA
+    freeze_vlm_text: bool = True  # the paper's VLM is a feature extractor for a light skill encoder
+    # Square image size fed to the VLM; None = the VLM's own (512 for SmolVLM2). Resize-with-pad, no tiling.
+    vlm_image_size: int | None = None
+    tokenizer_max_length: int = 48  # LIBERO instructions are < 20 words
+    skill_dim: int = 128  # dimension d of the continuous skill embedding z
+    skill_encoder_dim: int = 512  # width of the skill encoder's attention pooling / MLP
+    skill_encoder_heads: int = 8
+    # Control steps per VLM query (the skill horizon). 10 = 0.5 s at 20 Hz: one VLM call per action chunk,
+    # which is the rate a monolithic VLA with chunk 10 pays, and the floor the issue benchmarks against.
+    skill_horizon: int = 10
+    # Query times (control steps from the horizon start) of the waypoints; None = [midpoint, endpoint].
+    waypoint_query_times: list[int] | None = None
+    eef_history_length: int = 5  # recent EEF trajectory fed to the waypoint decoder: 0.25 s at 20 Hz
+    waypoint_hidden_dim: int = 256
+    waypoint_layers: int = 3
+
+    # ---------------------------------------------------------------- skill-space objective
+    snn_temperature: float = 0.1  # T in exp(-||z_i - z_j||² / T); z is L2-normalised so ||.||² in [0, 4]
+    # sigma in w_ij = exp(-D_traj(i, j) / sigma), D_traj the mean squared gap of normalised futures.
+    traj_similarity_bandwidth: float = 0.5
+    snn_loss_weight: float = 1.0
+    waypoint_pose_loss_weight: float = 1.0
+    waypoint_gripper_loss_weight: float = 0.5
+    flow_loss_weight: float = 1.0
+
+    # ---------------------------------------------------------------- low level (flow matching)
+    wrist_image_size: int = 128  # the low level's wrist view: ResNet-18 at 128² costs ~10 ms on a CPU core
+    # torchvision ResNet-18 state dict (.pth/.safetensors) to start the wrist encoder from; None = scratch
+    # (the paper trains from scratch on LIBERO).
+    wrist_encoder_weights: str | None = None
+    low_level_dim: int = 256
+    low_level_layers: int = 4
+    low_level_heads: int = 4
+    low_level_dropout: float = 0.0
+    num_denoise_steps: int = 10  # Euler steps at inference (paper: 10)
+    # Beta(1.5, 1.0) timestep sampling over [0.001, 1], the openpi/SmolVLA convention.
+    time_sampling_beta_alpha: float = 1.5
+    time_sampling_beta_beta: float = 1.0
+
+    # ---------------------------------------------------------------- training stages
+    stage: str = "skill"  # "skill" (stage 1), "control" (stage 2, high level frozen) or "joint"
+    # Stage-1 `pretrained_model` folder (or hub id) whose high level + waypoint decoder stage 2 starts from.
+    skill_checkpoint: str | None = None
+    # Stage 2 with a frozen high level: compute z once per dataset frame and reuse it every epoch, so the
+    # VLM never runs while training the low level. False runs the VLM on every batch (k = 0 only).
+    use_skill_cache: bool = True
+    skill_cache_dir: str | None = None  # None = ~/.cache/lerobot_hiervla/skill_cache
+    skill_cache_batch_size: int = 16
+
+    # ---------------------------------------------------------------- inference fast paths
+    inference_dtype: str = "float32"  # "bfloat16" runs the VLM in bf16 at inference (CPU AMX / GPU)
+    compile_low_level: bool = False  # torch.compile the low level's denoiser (GPU; CUDA graphs via mode)
+    compile_mode: str = "reduce-overhead"
+
+    # ---------------------------------------------------------------- optimisation presets per stage
+    optimizer_lr: float | None = None  # None = the stage's preset below
+    skill_stage_lr: float = 1e-4
+    control_stage_lr: float = 1e-4
+    joint_stage_lr: float = 5e-5
+    optimizer_betas: tuple[float, float] = (0.9, 0.95)
+    optimizer_eps: float = 1e-8
+    optimizer_weight_decay: float = 1e-4
+    optimizer_grad_clip_norm: float = 10.0
+    scheduler_warmup_steps: int = 500
+    scheduler_decay_steps: int = 30_000
+    scheduler_decay_lr: float = 2.5e-6
+
+    # LeRobot's base defaults to True, which makes a plain `lerobot-train` die asking for a repo_id.
+    push_to_hub: bool = False
+
+    def __post_init__(self):
+        super().__post_init__()
+
+        def need(cond: bool, msg: str):
+            if not cond:
+                raise ValueError(f"HierVLAConfig: {msg}")
+
+        need(self.stage in STAGES, f"stage={self.stage!r}; choose one of {STAGES} (--policy.stage=...).")
+        need(
+            self.stage != "control" or bool(self.skill_checkpoint),
+            "stage='control' trains the low level on a frozen stage-1 high level and needs "
+            "--policy.skill_checkpoint=<stage-1 output>/checkpoints/last/pretrained_model (or a hub id).",
+        )
+        need(self.chunk_size >= 1, f"chunk_size={self.chunk_size} must be >= 1.")
+        need(
+            1 <= self.n_action_steps <= self.chunk_size,
+            f"n_action_steps={self.n_action_steps} must be in 1..chunk_size={self.chunk_size}.",
+        )
+        need(self.n_obs_steps == 1, f"n_obs_steps={self.n_obs_steps}: HierVLA uses one frame; set 1.")
+        need(self.skill_horizon >= 1, f"skill_horizon={self.skill_horizon} must be >= 1.")
+        if self.waypoint_query_times is None:
+            self.waypoint_query_times = [max(1, self.skill_horizon // 2), self.skill_horizon]
+        self.waypoint_query_times = [int(q) for q in self.waypoint_query_times]
+        need(
+            len(self.waypoint_query_times) >= 1
+            and all(1 <= q <= self.skill_horizon for q in self.waypoint_query_times),
+            f"waypoint_query_times={self.waypoint_query_times} must be steps in 1..skill_horizon="
+            f"{self.skill_horizon} (default: midpoint and endpoint).",
+        )
+        need(self.eef_history_length >= 1, f"eef_history_length={self.eef_history_length} must be >= 1.")
+        need(self.num_vlm_layers >= 0, f"num_vlm_layers={self.num_vlm_layers} must be >= 0 (0 = all).")
+        need(self.skill_dim >= 2, f"skill_dim={self.skill_dim} must be >= 2.")
+        need(
+            self.skill_encoder_dim % self.skill_encoder_heads == 0,
+            f"skill_encoder_dim={self.skill_encoder_dim} must be divisible by skill_encoder_heads="
+            f"{self.skill_encoder_heads}.",
+        )
+        need(
+            self.low_level_dim % self.low_level_heads == 0 and self.low_level_dim % 2 == 0,
+            f"low_level_dim={self.low_level_dim} must be even and divisible by low_level_heads="
+            f"{self.low_level_heads}.",
+        )
+        need(self.snn_temperature > 0, f"snn_temperature={self.snn_temperature} must be > 0.")
+        need(
+            self.traj_similarity_bandwidth > 0,
+            f"traj_similarity_bandwidth={self.traj_similarity_bandwidth} must be > 0.",
+        )
+        for name in ("snn_loss_weight", "waypoint_pose_loss_weight", "waypoint_gripper_loss_weight",
+                     "flow_loss_weight"):
+            need(getattr(self, name) >= 0, f"{name}={getattr(self, name)} must be >= 0.")
+        need(self.num_denoise_steps >= 1, f"num_denoise_steps={self.num_denoise_steps} must be >= 1.")
+        need(self.wrist_image_size >= 32, f"wrist_image_size={self.wrist_image_size} must be >= 32.")
+        need(
+            self.vlm_image_size is None or self.vlm_image_size >= 16,
+            f"vlm_image_size={self.vlm_image_size} must be None (the VLM's own) or >= 16.",
+        )
+        need(self.tokenizer_max_length >= 4, f"tokenizer_max_length={self.tokenizer_max_length} is too short.")
+        need(
+            self.inference_dtype in ("float32", "bfloat16"),
+            f"inference_dtype={self.inference_dtype!r}; choose 'float32' or 'bfloat16'.",
+        )
+        need(
+            self.side_camera_key != self.wrist_camera_key,
+            f"side_camera_key and wrist_camera_key are both {self.side_camera_key!r}; they must differ.",
+        )
+        need(self.eef_pose_dims >= 1, f"eef_pose_dims={self.eef_pose_dims} must be >= 1.")
+        need(self.skill_cache_batch_size >= 1, "skill_cache_batch_size must be >= 1.")
+
+    # ---------------------------------------------------------------- LeRobot hooks
+    def validate_features(self) -> None:
+        """Fail early, naming the key and the fix, when the dataset/env features don't fit HierVLA."""
+        images = self.image_features
+        for role, key in (("side_camera_key", self.side_camera_key), ("wrist_camera_key", self.wrist_camera_key)):
+            if key not in images:
+                raise ValueError(
+                    f"HierVLA needs camera {key!r} ({role}) but the input features have cameras "
+                    f"{sorted(images)}; pass --policy.{role}=<one of them> or --rename_map."
+                )
+            shape = images[key].shape
+            if len(shape) != 3 or shape[0] != 3:
+                raise ValueError(f"camera {key!r} has shape {tuple(shape)}; expected (3, H, W).")
+        state = self.robot_state_feature
+        if state is None:
+            raise ValueError(
+                "HierVLA needs 'observation.state' (EEF pose + gripper, LIBERO: 8-d) in the input features."
+            )
+        if state.shape[0] <= self.eef_pose_dims:
+            raise ValueError(
+                f"observation.state has {state.shape[0]} dims but eef_pose_dims={self.eef_pose_dims}: the "
+                "state must hold the EEF pose followed by the gripper state (LIBERO: 8 = 3 pos + 3 "
+                "axis-angle + 2 gripper); set --policy.eef_pose_dims."
+            )
+        if self.action_feature is None:
+            raise ValueError("HierVLA needs an 'action' output feature (LIBERO: 7-d).")
+        if self.action_feature.type is not FeatureType.ACTION:
+            raise ValueError("the 'action' feature must have type ACTION.")
+
+    @property
+    def state_dim(self) -> int:
+        return self.robot_state_feature.shape[0]
+
+    @property
+    def action_dim(self) -> int:
+        return self.action_feature.shape[0]
+
+    @property
+    def stage_lr(self) -> float:
+        if self.optimizer_lr is not None:
+            return self.optimizer_lr
+        return {"skill": self.skill_stage_lr, "control": self.control_stage_lr, "joint": self.joint_stage_lr}[
+            self.stage
+        ]
+
+    def get_optimizer_preset(self) -> AdamWConfig:
+        return AdamWConfig(
+            lr=self.stage_lr,
+            betas=self.optimizer_betas,
+            eps=self.optimizer_eps,
+            weight_decay=self.optimizer_weight_decay,
+            grad_clip_norm=self.optimizer_grad_clip_norm,
+        )
+
+    def get_scheduler_preset(self) -> CosineDecayWithWarmupSchedulerConfig:
+        return CosineDecayWithWarmupSchedulerConfig(
+            peak_lr=self.stage_lr,
+            decay_lr=self.scheduler_decay_lr,
+            num_warmup_steps=self.scheduler_warmup_steps,
+            num_decay_steps=self.scheduler_decay_steps,
+        )
+
+    @property
+    def observation_delta_indices(self) -> None:
+        # Future states come from an index lookup (see future_states.py), never from extra video frames.
+        return None
+
+    @property
+    def action_delta_indices(self) -> list[int]:
+        return list(range(self.chunk_size))
+
+    @property
+    def reward_delta_indices(self) -> None:
+        return None

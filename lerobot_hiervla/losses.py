@@ -1,0 +1,104 @@
+"""Skill-space objective: trajectory-similarity-weighted Soft-Nearest-Neighbour loss, waypoint losses.
+
+Notation (batch of B samples, i, j, k index samples):
+    z_i        skill embedding of sample i, L2-normalised, (B, d)
+    F_i        its future EEF trajectory over the skill horizon, relative to its current state, (B, H, S)
+    d_ij       = ||z_i - z_j||²                                         (embedding distance)
+    D_ij       = mean_{h, s} (F_i[h, s] - F_j[h, s])²                    (future-trajectory distance)
+    w_ij       = exp(-D_ij / sigma)                     in (0, 1]        (trajectory similarity)
+
+    L_SNN = 1/B sum_i  -log(  sum_{j != i} w_ij exp(-d_ij / T)  /  sum_{k != i} exp(-d_ik / T)  )
+
+With binary w (same label = 1, else 0) this is Frosst et al.'s Soft-Nearest-Neighbour loss; the
+continuous weights make "neighbours" the samples whose futures look alike, so minimising it pulls
+together embeddings of similar futures and pushes dissimilar ones apart. The ratio is <= 1 (w <= 1), so
+L_SNN >= 0, and it is 0 only when all probability mass sits on samples with identical futures.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+
+def trajectory_similarity(future: Tensor, bandwidth: float, valid: Tensor | None = None) -> Tensor:
+    """w_ij = exp(-D_ij / bandwidth) with D_ij the mean squared gap of two futures.
+
+    Args:
+        future: (B, H, S) future trajectories, each relative to its own current state.
+        valid: optional (B, H) bool mask of real (non-clamped) future steps; a pair is compared over the
+            steps valid in both.
+    Returns:
+        (B, B) similarity in (0, 1].
+    """
+    b = future.shape[0]
+    flat = future.reshape(b, -1, future.shape[-1])  # (B, H, S)
+    diff = (flat[:, None] - flat[None, :]).pow(2).mean(-1)  # (B, B, H)
+    if valid is None:
+        dist = diff.mean(-1)
+    else:
+        both = (valid[:, None] & valid[None, :]).to(diff.dtype)  # (B, B, H)
+        dist = (diff * both).sum(-1) / both.sum(-1).clamp_min(1.0)
+    return torch.exp(-dist / bandwidth)
+
+
+def weighted_snn_loss(z: Tensor, weights: Tensor, temperature: float) -> Tensor:
+    """The weighted Soft-Nearest-Neighbour loss of the module docstring.
+
+    Args:
+        z: (B, d) embeddings (normalised by the caller).
+        weights: (B, B) similarities w_ij in [0, 1]; the diagonal is ignored.
+        temperature: T > 0.
+    Returns:
+        scalar loss; 0 for B < 2 (no neighbours to compare).
+    """
+    b = z.shape[0]
+    if b < 2:
+        return z.sum() * 0.0
+    dist = torch.cdist(z, z).pow(2)  # (B, B)
+    logits = -dist / temperature
+    eye = torch.eye(b, dtype=torch.bool, device=z.device)
+    logits = logits.masked_fill(eye, float("-inf"))
+    log_denominator = torch.logsumexp(logits, dim=1)  # (B,)
+    # log sum_j w_ij exp(l_ij): log w is -inf where w = 0, which logsumexp handles.
+    log_w = torch.log(weights.clamp_min(0.0)).masked_fill(eye, float("-inf"))
+    log_numerator = torch.logsumexp(logits + log_w, dim=1)  # (B,)
+    # A row whose weights are all 0 (no similar future in the batch) carries no neighbour information.
+    has_neighbour = torch.isfinite(log_numerator)
+    per_sample = (log_denominator - log_numerator).masked_fill(~has_neighbour, 0.0)
+    return per_sample.sum() / has_neighbour.sum().clamp_min(1)
+
+
+def waypoint_losses(pred: Tensor, target: Tensor, pose_dims: int, valid: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    """MSE on the pose part and on the gripper part of predicted waypoints (normalised state space).
+
+    Args:
+        pred, target: (B, Q, S) waypoints for Q query times.
+        valid: optional (B, Q) mask; padded queries (past an episode's end are clamped, not padded, so
+            this is for callers that pad) do not count.
+    Returns:
+        (pose_loss, gripper_loss) scalars.
+    """
+    err = (pred - target).pow(2)  # (B, Q, S)
+    pose = err[..., :pose_dims].mean(-1)  # (B, Q)
+    grip = err[..., pose_dims:].mean(-1)
+    if valid is None:
+        return pose.mean(), grip.mean()
+    m = valid.to(err.dtype)
+    n = m.sum().clamp_min(1.0)
+    return (pose * m).sum() / n, (grip * m).sum() / n
+
+
+def masked_flow_loss(pred_velocity: Tensor, target_velocity: Tensor, action_is_pad: Tensor | None) -> Tensor:
+    """Flow-matching regression over an action chunk; padded steps (past an episode's end) are ignored.
+
+    Args:
+        pred_velocity, target_velocity: (B, T, A).
+        action_is_pad: (B, T) bool or None.
+    """
+    err = F.mse_loss(pred_velocity, target_velocity, reduction="none").mean(-1)  # (B, T)
+    if action_is_pad is None:
+        return err.mean()
+    keep = (~action_is_pad).to(err.dtype)
+    return (err * keep).sum() / keep.sum().clamp_min(1.0)

@@ -1,0 +1,320 @@
+"""HierVLAPolicy: the thin LeRobot wrapper (stages, caching, queues) over the plain modules.
+
+Two verbs: `forward(batch) -> (loss, logs)` for the current `config.stage`, and `select_action(batch)`.
+
+Inference, per environment step t of an episode (all envs of a vector env step in lockstep):
+    k = t mod skill_horizon
+    k == 0: query the VLM -> z (cached for the whole horizon), drop any queued actions
+    queue empty: waypoints = decoder(z, recent states, k) -> low-level chunk, keep n_action_steps actions
+    pop one action
+so a T-step episode makes exactly ceil(T / skill_horizon) VLM calls (counters `vlm_calls`,
+`low_level_calls`, cumulative; `reset_counters()` zeroes them).
+
+Training targets (future states, EEF history) come from `StateTable`, gathered by `batch["index"]`.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import deque
+from contextlib import nullcontext
+
+import torch
+from torch import Tensor
+
+from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS, OBS_STATE
+
+from .configuration_hiervla import HierVLAConfig
+from .future_states import StateTable
+from .high_level import HighLevel
+from .losses import masked_flow_loss, trajectory_similarity, waypoint_losses, weighted_snn_loss
+from .low_level import LowLevelPolicy
+from .skill_cache import SkillCache, load_skill_checkpoint
+from .telemetry import EpisodeTelemetry
+from .waypoint_decoder import WaypointDecoder
+
+NORM_EPS = 1e-8  # LeRobot's NormalizerProcessorStep epsilon: lookups must normalise exactly like it
+
+
+class HierVLAPolicy(PreTrainedPolicy):
+    config_class = HierVLAConfig
+    name = "hiervla"
+
+    def __init__(self, config: HierVLAConfig, dataset_stats=None, dataset_meta=None,
+                 _weights_from_checkpoint: bool = False, **kwargs):
+        super().__init__(config)
+        config.validate_features()
+        self.config = config
+        s, a = config.state_dim, config.action_dim
+        # The VLM's pretrained weights are needed only when nothing else provides them: a HierVLA
+        # checkpoint (from_pretrained) or the stage-1 checkpoint (stage 2) already holds them.
+        load_weights = config.load_vlm_weights and not _weights_from_checkpoint and config.stage != "control"
+        self.high_level = HighLevel(config, s, load_weights=load_weights)
+        self.waypoint_decoder = WaypointDecoder(
+            config.skill_dim, s, config.eef_history_length, config.waypoint_hidden_dim, config.waypoint_layers,
+            config.skill_horizon,
+        )
+        self.low_level = LowLevelPolicy(config, s, a)
+        # State statistics, to normalise looked-up states exactly as the preprocessor normalises the batch.
+        self.register_buffer("state_mean", torch.zeros(s))
+        self.register_buffer("state_std", torch.ones(s))
+        self.register_buffer("has_state_stats", torch.tensor(False))
+        if dataset_stats is not None and OBS_STATE in dataset_stats:
+            self.state_mean.copy_(torch.as_tensor(dataset_stats[OBS_STATE]["mean"], dtype=torch.float32).view(s))
+            self.state_std.copy_(torch.as_tensor(dataset_stats[OBS_STATE]["std"], dtype=torch.float32).view(s))
+            self.has_state_stats.fill_(True)
+        self._dataset_meta = dataset_meta
+        self._dataset_stats = dataset_stats
+        self._state_table: StateTable | None = None
+        self._skill_cache: SkillCache | None = None
+        if config.stage == "control":
+            if not _weights_from_checkpoint:
+                load_skill_checkpoint(self, config.skill_checkpoint)
+            self.high_level.freeze_all()
+        self._compiled_denoiser = None
+        self.telemetry = EpisodeTelemetry()
+        self.reset_counters()
+        self.reset()
+
+    # ------------------------------------------------------------------ LeRobot plumbing
+    @classmethod
+    def from_pretrained(cls, pretrained_name_or_path, *, config=None, strict: bool = True, **kwargs):
+        """Load a HierVLA checkpoint. Strict by default: a missing or unexpected key is an error, since a
+        silently random-initialised part would evaluate as a broken policy."""
+        from lerobot.configs import PreTrainedConfig
+
+        if config is None:
+            hub_keys = ("force_download", "resume_download", "proxies", "token", "cache_dir",
+                        "local_files_only", "revision")
+            config = PreTrainedConfig.from_pretrained(
+                pretrained_name_or_path, **{k: kwargs[k] for k in hub_keys if k in kwargs}
+            )
+        return super().from_pretrained(
+            pretrained_name_or_path, config=config, strict=strict, _weights_from_checkpoint=True, **kwargs
+        )
+
+    def get_optim_params(self):
+        # Frozen parts (VLM towers; the whole high level in stage 2) never reach the optimizer.
+        return [p for p in self.parameters() if p.requires_grad]
+
+    def train(self, mode: bool = True):
+        super().train(mode)
+        if getattr(self.high_level, "frozen_all", False):
+            self.high_level.eval()
+        return self
+
+    def reset(self):
+        """Start a new episode: forget the skill, its step counter, the action queue and state history."""
+        if getattr(self, "_step", 0):
+            self.telemetry.end_episode()
+        self._step = 0
+        self._z: Tensor | None = None
+        self._queue: deque[Tensor] = deque()
+        self._history: deque[Tensor] = deque(maxlen=self.config.eef_history_length)
+
+    def reset_counters(self):
+        self.vlm_calls = 0
+        self.low_level_calls = 0
+
+    # ------------------------------------------------------------------ input checks
+    def _check_batch(self, batch: dict, training: bool) -> None:
+        cfg = self.config
+        for key in (cfg.side_camera_key, cfg.wrist_camera_key, OBS_STATE):
+            if key not in batch:
+                raise KeyError(
+                    f"HierVLA batch is missing {key!r}; present: {sorted(k for k in batch if k.startswith('observation'))}. "
+                    "Use --rename_map or --policy.side_camera_key/--policy.wrist_camera_key."
+                )
+        if OBS_LANGUAGE_TOKENS not in batch:
+            raise KeyError(
+                f"HierVLA batch has no {OBS_LANGUAGE_TOKENS!r}: pass it through the policy's preprocessor "
+                "(make_pre_post_processors), which tokenises batch['task']."
+            )
+        if batch[OBS_STATE].shape[-1] != cfg.state_dim:
+            raise ValueError(
+                f"{OBS_STATE!r} has last dim {batch[OBS_STATE].shape[-1]}; this policy expects {cfg.state_dim}."
+            )
+        if training:
+            if ACTION not in batch or batch[ACTION].shape[-1] != cfg.action_dim:
+                got = None if ACTION not in batch else tuple(batch[ACTION].shape)
+                raise ValueError(f"'action' must be (B, {cfg.chunk_size}, {cfg.action_dim}); got {got}.")
+            if "index" not in batch:
+                raise KeyError("training batches need 'index' (LeRobot datasets provide it) for future states.")
+
+    # ------------------------------------------------------------------ training-time lookups
+    def normalize_state(self, raw: Tensor) -> Tensor:
+        return (raw - self.state_mean) / (self.state_std + NORM_EPS)
+
+    def state_table(self) -> StateTable:
+        if self._state_table is None:
+            if self._dataset_meta is None:
+                raise RuntimeError(
+                    "HierVLA's training losses need future states of the dataset: build the policy with "
+                    "dataset_meta (lerobot-train's make_policy passes it)."
+                )
+            if not bool(self.has_state_stats):
+                raise RuntimeError("HierVLA training needs dataset_stats for observation.state.")
+            self._state_table = StateTable.from_dataset_root(self._dataset_meta.root)
+        return self._state_table
+
+    def _lookup(self, index: Tensor, offsets: Tensor) -> tuple[Tensor, Tensor]:
+        """Normalised states at index + offsets (clamped to the episode): (B, K, S), valid (B, K)."""
+        raw, valid = self.state_table().gather(index, offsets)
+        dev = self.state_mean.device
+        return self.normalize_state(raw.to(dev)), valid.to(dev)
+
+    def _history_offsets(self, k: Tensor) -> Tensor:
+        h = self.config.eef_history_length
+        return k[:, None].cpu() + torch.arange(-h + 1, 1)[None]  # (B, h)
+
+    # ------------------------------------------------------------------ losses
+    def _images(self, batch) -> list[Tensor]:
+        return [batch[self.config.side_camera_key], batch[self.config.wrist_camera_key]]
+
+    def _skill(self, batch) -> Tensor:
+        return self.high_level(
+            self._images(batch), batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK], batch[OBS_STATE]
+        )
+
+    def _skill_space_losses(self, batch, z: Tensor) -> dict[str, Tensor]:
+        """SNN over future-trajectory similarity + waypoint losses at a random low-level step k."""
+        cfg, idx = self.config, batch["index"]
+        b, horizon = z.shape[0], cfg.skill_horizon
+        future, fut_valid = self._lookup(idx, torch.arange(1, horizon + 1))  # (B, H, S)
+        current = batch[OBS_STATE][:, None]  # (B, 1, S) normalised
+        weights = trajectory_similarity(future - current, cfg.traj_similarity_bandwidth, fut_valid)
+        k = torch.randint(0, horizon, (b,))
+        history, _ = self._lookup(idx, self._history_offsets(k))  # (B, h, S) ending at t0 + k
+        targets, _ = self._lookup(idx, torch.tensor(cfg.waypoint_query_times))  # (B, Q, S)
+        pred = self.waypoint_decoder(z, history, k.to(z.device), cfg.waypoint_query_times)
+        pose, grip = waypoint_losses(pred, targets, cfg.eef_pose_dims)
+        return {"snn_loss": weighted_snn_loss(z, weights, cfg.snn_temperature), "waypoint_pose_loss": pose,
+                "waypoint_gripper_loss": grip, "traj_similarity_mean": weights.mean()}
+
+    def _control_losses(self, batch, z: Tensor, k: Tensor) -> dict[str, Tensor]:
+        """Flow loss at frame t = t0 + k, conditioned on decoder waypoints; waypoints supervised too."""
+        cfg, idx = self.config, batch["index"]
+        history, _ = self._lookup(idx, self._history_offsets(torch.zeros_like(k)))  # (B, h, S) ending at t
+        q = torch.tensor(cfg.waypoint_query_times)
+        targets, _ = self._lookup(idx, q[None] - k[:, None].cpu())  # (B, Q, S) at t0 + q
+        k_dev = k.to(z.device)
+        waypoints = self.waypoint_decoder(z, history, k_dev, cfg.waypoint_query_times)
+        pose, grip = waypoint_losses(waypoints, targets, cfg.eef_pose_dims)
+        cond = self.low_level.condition(batch[cfg.wrist_camera_key], batch[OBS_STATE], k_dev, waypoints)
+        v_pred, v_target = self.low_level.loss_terms(cond, batch[ACTION])
+        flow = masked_flow_loss(v_pred, v_target, batch.get("action_is_pad"))
+        return {"flow_loss": flow, "waypoint_pose_loss": pose, "waypoint_gripper_loss": grip}
+
+    def _control_skill(self, batch) -> tuple[Tensor, Tensor]:
+        """z of each sample's horizon start t0 = t - k, and k, for stage 2."""
+        b = batch[OBS_STATE].shape[0]
+        if self.config.use_skill_cache:
+            if self._skill_cache is None:
+                self._skill_cache = SkillCache.build_or_load(self, self._dataset_meta, self._dataset_stats)
+            idx = batch["index"]
+            into_episode = self.state_table().steps_into_episode(idx)  # (B,)
+            k_max = torch.clamp(into_episode, max=self.config.skill_horizon - 1)
+            k = (torch.rand(b) * (k_max + 1).float()).long()  # uniform in 0..k_max
+            return self._skill_cache.lookup(idx.cpu() - k).to(self.state_mean.device), k
+        with torch.no_grad():  # frozen high level, no cache: z of this very frame, so k = 0
+            return self._skill(batch), torch.zeros(b, dtype=torch.long)
+
+    def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
+        if reduction != "mean":
+            raise ValueError(f"HierVLA's batch-level SNN loss supports reduction='mean' only, got {reduction!r}.")
+        self._check_batch(batch, training=True)
+        cfg = self.config
+        terms: dict[str, Tensor] = {}
+        if cfg.stage == "skill":
+            terms.update(self._skill_space_losses(batch, self._skill(batch)))
+        elif cfg.stage == "control":
+            z, k = self._control_skill(batch)
+            terms.update(self._control_losses(batch, z, k))
+        else:  # joint: gradients reach the high level through z; low level at the horizon start (k = 0)
+            z = self._skill(batch)
+            skill = self._skill_space_losses(batch, z)
+            control = self._control_losses(batch, z, torch.zeros(z.shape[0], dtype=torch.long))
+            terms["snn_loss"], terms["traj_similarity_mean"] = skill["snn_loss"], skill["traj_similarity_mean"]
+            terms["flow_loss"] = control["flow_loss"]
+            terms["waypoint_pose_loss"] = (skill["waypoint_pose_loss"] + control["waypoint_pose_loss"]) / 2
+            terms["waypoint_gripper_loss"] = (skill["waypoint_gripper_loss"] + control["waypoint_gripper_loss"]) / 2
+        weights = {"snn_loss": cfg.snn_loss_weight, "waypoint_pose_loss": cfg.waypoint_pose_loss_weight,
+                   "waypoint_gripper_loss": cfg.waypoint_gripper_loss_weight, "flow_loss": cfg.flow_loss_weight}
+        loss = sum(weights[name] * value for name, value in terms.items() if name in weights)
+        logs = {name: float(value.detach()) for name, value in terms.items()}
+        logs["loss"] = float(loss.detach())
+        return loss, logs
+
+    # ------------------------------------------------------------------ inference
+    def _vlm_context(self):
+        if self.config.inference_dtype == "bfloat16":
+            return torch.autocast(device_type=self.state_mean.device.type, dtype=torch.bfloat16)
+        return nullcontext()
+
+    def _query_skill(self, batch) -> Tensor:
+        with self._vlm_context():
+            z = self._skill(batch)
+        self.vlm_calls += 1
+        return z.float()
+
+    def _denoiser(self):
+        if self.config.compile_low_level and self._compiled_denoiser is None:
+            self._compiled_denoiser = torch.compile(self.low_level.denoiser, mode=self.config.compile_mode)
+        return self._compiled_denoiser or self.low_level.denoiser
+
+    def _low_level_chunk(self, batch, k: int) -> Tensor:
+        """One low-level call at step k of the horizon. Returns (B, chunk, A) normalised actions."""
+        state = batch[OBS_STATE]
+        history = torch.stack(list(self._history), dim=1)  # (B, h, S), oldest first
+        k_t = torch.full((state.shape[0],), k, dtype=torch.long, device=state.device)
+        waypoints = self.waypoint_decoder(self._z, history, k_t, self.config.waypoint_query_times)
+        cond = self.low_level.condition(batch[self.config.wrist_camera_key], state, k_t, waypoints)
+        chunk = self.low_level.sample(cond, denoiser=self._denoiser())
+        self.low_level_calls += 1
+        self.last_waypoints = waypoints
+        return chunk
+
+    def _observe(self, batch) -> int:
+        """Record the state, query the VLM at a horizon start; returns k (step within the horizon)."""
+        state = batch[OBS_STATE]
+        if self._history and self._history[-1].shape[0] != state.shape[0]:
+            raise ValueError("batch size changed within an episode; call policy.reset() between episodes.")
+        if not self._history:  # episode start: the past is the present
+            self._history.extend([state] * self.config.eef_history_length)
+        else:
+            self._history.append(state)
+        k = self._step % self.config.skill_horizon
+        if k == 0:
+            self._z = self._query_skill(batch)
+            self._queue.clear()  # a new skill: actions planned for the old one are dropped
+        return k
+
+    @torch.inference_mode()
+    def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
+        """The low level's action chunk for the current step (B, chunk, A); advances nothing."""
+        self._check_batch(batch, training=False)
+        if self._z is None:
+            self._z = self._query_skill(batch)
+        if not self._history:
+            self._history.extend([batch[OBS_STATE]] * self.config.eef_history_length)
+        return self._low_level_chunk(batch, self._step % self.config.skill_horizon)
+
+    @torch.inference_mode()
+    def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
+        start = time.perf_counter()
+        self._check_batch(batch, training=False)
+        vlm_before, low_before = self.vlm_calls, self.low_level_calls
+        k = self._observe(batch)
+        if not self._queue:
+            chunk = self._low_level_chunk(batch, k)  # (B, T, A)
+            self._queue.extend(chunk[:, : self.config.n_action_steps].transpose(0, 1))  # n x (B, A)
+        action = self._queue.popleft()
+        self._step += 1
+        self.telemetry.step(time.perf_counter() - start, vlm=self.vlm_calls > vlm_before,
+                            low_level=self.low_level_calls > low_before)
+        return action
+
+
+logging.getLogger(__name__).debug("HierVLA policy module loaded")

@@ -1,0 +1,193 @@
+"""Stage 2 plumbing: load the stage-1 checkpoint, and cache the frozen high level's z per dataset frame.
+
+With the high level frozen, z(frame) is a fixed function of the frame's images, instruction and state.
+Stage 2 trains the low level at frame t from the skill of its horizon start t0 = t - k; computing z(t0)
+on the fly would decode t0's video frames and run the VLM on every batch. Instead one pass over the
+dataset computes z for every frame, stores it (safetensors, ~0.5 KB per frame at d = 128) under a key that
+hashes everything z depends on — the stage-1 weights, the dataset's files, the image and tokenizer
+settings — and every later epoch and run reads it back. Change any of those and the key changes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+from lerobot.utils.constants import OBS_STATE
+
+# Fields of HierVLAConfig that change the high level's output, hence must match the stage-1 checkpoint.
+HIGH_LEVEL_FIELDS = (
+    "vlm_model_name", "num_vlm_layers", "vlm_image_size", "skill_dim", "skill_encoder_dim",
+    "skill_encoder_heads", "side_camera_key", "wrist_camera_key", "tokenizer_max_length",
+)
+# Fields that fix the waypoint decoder's shape and meaning.
+DECODER_FIELDS = ("skill_horizon", "waypoint_query_times", "eef_history_length", "waypoint_hidden_dim",
+                  "waypoint_layers", "eef_pose_dims")
+SKILL_PREFIXES = ("high_level.", "waypoint_decoder.")
+
+
+def resolve_checkpoint(path_or_repo: str) -> Path:
+    """A local `pretrained_model` folder, or a hub id downloaded to the local cache."""
+    p = Path(path_or_repo).expanduser()
+    if p.is_dir():
+        return p
+    if p.exists() or str(path_or_repo).startswith((".", "/", "~")):
+        raise FileNotFoundError(f"skill_checkpoint={path_or_repo!r} is not a folder with a HierVLA checkpoint.")
+    from huggingface_hub import snapshot_download
+
+    return Path(snapshot_download(str(path_or_repo), allow_patterns=["*.json", "*.safetensors"]))
+
+
+def load_skill_checkpoint(policy, path_or_repo: str) -> None:
+    """Copy the stage-1 high level + waypoint decoder into `policy`, after checking they fit it."""
+    from lerobot.configs import PreTrainedConfig
+    from safetensors.torch import load_file
+
+    folder = resolve_checkpoint(path_or_repo)
+    for name in ("config.json", "model.safetensors"):
+        if not (folder / name).is_file():
+            raise FileNotFoundError(
+                f"skill_checkpoint {folder} has no {name}: point it at a stage-1 run's "
+                "checkpoints/<step>/pretrained_model folder."
+            )
+    stage1 = PreTrainedConfig.from_pretrained(folder)
+    if stage1.type != "hiervla":
+        raise ValueError(f"skill_checkpoint {folder} is a {stage1.type!r} policy, not hiervla.")
+    cfg = policy.config
+    mismatched = {
+        f: (getattr(stage1, f), getattr(cfg, f))
+        for f in HIGH_LEVEL_FIELDS + DECODER_FIELDS
+        if getattr(stage1, f) != getattr(cfg, f)
+    }
+    if stage1.robot_state_feature.shape != cfg.robot_state_feature.shape:
+        mismatched["observation.state shape"] = (stage1.robot_state_feature.shape, cfg.robot_state_feature.shape)
+    if mismatched:
+        detail = "; ".join(f"{k}: checkpoint {a!r} vs this run {b!r}" for k, (a, b) in mismatched.items())
+        raise ValueError(
+            f"skill_checkpoint {folder} does not match this configuration ({detail}). Pass the same values "
+            "as in stage 1 (e.g. --policy.<field>=<checkpoint value>)."
+        )
+    state = load_file(str(folder / "model.safetensors"))
+    for prefix in SKILL_PREFIXES:
+        module = getattr(policy, prefix.rstrip("."))
+        sub = {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)}
+        module.load_state_dict(sub, strict=True)  # raises on any missing / unexpected / mis-shaped key
+    mean, std = state.get("state_mean"), state.get("state_std")
+    if mean is not None and bool(policy.has_state_stats) and not (
+        torch.allclose(mean, policy.state_mean, atol=1e-4) and torch.allclose(std, policy.state_std, atol=1e-4)
+    ):
+        logging.warning(
+            "stage-2 dataset's observation.state statistics differ from stage 1's: the frozen high level "
+            "sees differently normalised states than it was trained on."
+        )
+    policy.skill_checkpoint_folder = folder
+
+
+def _file_digest(path: Path, h) -> None:
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+
+
+def cache_key(policy, dataset_root: Path) -> str:
+    """sha256 over the stage-1 weights, the dataset's files and the high level's input settings."""
+    cfg = policy.config
+    h = hashlib.sha256()
+    settings = {f: getattr(cfg, f) for f in HIGH_LEVEL_FIELDS}
+    settings["effective_image_size"] = policy.high_level.image_size
+    h.update(json.dumps(settings, sort_keys=True, default=str).encode())
+    folder = getattr(policy, "skill_checkpoint_folder", None)
+    if folder is not None:
+        _file_digest(Path(folder) / "model.safetensors", h)
+    else:  # no checkpoint file (tests, joint-trained weights): hash the high level's tensors themselves
+        for k, v in sorted(policy.high_level.state_dict().items()):
+            h.update(k.encode())
+            h.update(v.detach().cpu().contiguous().numpy().tobytes())
+    for meta in sorted(Path(dataset_root).glob("meta/**/*")):
+        if meta.is_file() and meta.suffix in (".json", ".jsonl", ".parquet"):
+            _file_digest(meta, h)
+    for f in sorted(Path(dataset_root).glob("data/**/*.parquet")) + sorted(Path(dataset_root).glob("videos/**/*")):
+        if f.is_file():  # name + size: hashing every video byte would cost as much as decoding it
+            h.update(f"{f.relative_to(dataset_root)}:{f.stat().st_size}".encode())
+    return h.hexdigest()[:32]
+
+
+def default_cache_dir() -> Path:
+    return Path(os.environ.get("HIERVLA_CACHE", Path.home() / ".cache" / "lerobot_hiervla")) / "skill_cache"
+
+
+class SkillCache:
+    """z of every dataset frame, row r = global frame index `first_index + r`. (N, d) float32."""
+
+    def __init__(self, z: Tensor, first_index: int, path: Path | None = None):
+        self.z = z
+        self.first_index = first_index
+        self.path = path
+
+    def lookup(self, index: Tensor) -> Tensor:
+        rows = index.long().cpu() - self.first_index
+        if rows.min() < 0 or rows.max() >= self.z.shape[0]:
+            raise IndexError("frame index outside the skill cache; the cache belongs to another dataset.")
+        return self.z[rows]
+
+    @classmethod
+    def build_or_load(cls, policy, dataset_meta, dataset_stats) -> "SkillCache":
+        from safetensors.torch import load_file, save_file
+
+        if dataset_meta is None:
+            raise RuntimeError("the stage-2 skill cache needs dataset_meta (lerobot-train passes it).")
+        root = Path(dataset_meta.root)
+        key = cache_key(policy, root)
+        cache_dir = Path(policy.config.skill_cache_dir) if policy.config.skill_cache_dir else default_cache_dir()
+        path = cache_dir / f"{key}.safetensors"
+        table = policy.state_table()
+        if path.is_file():
+            data = load_file(str(path))
+            if data["z"].shape[0] == len(table):
+                logging.info("HierVLA skill cache hit: %s", path)
+                return cls(data["z"], int(data["first_index"]), path)
+            logging.warning("skill cache %s has %d rows, dataset %d: rebuilding", path, data["z"].shape[0], len(table))
+        z = compute_all_skills(policy, dataset_meta, dataset_stats, len(table), table.first_index)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        save_file({"z": z, "first_index": torch.tensor(table.first_index)}, str(tmp), metadata={"key": key})
+        os.replace(tmp, path)  # atomic: an interrupted build never leaves a half cache behind
+        logging.info("HierVLA skill cache written: %s (%d frames)", path, z.shape[0])
+        return cls(z, table.first_index, path)
+
+
+@torch.no_grad()
+def compute_all_skills(policy, dataset_meta, dataset_stats, n_frames: int, first_index: int) -> Tensor:
+    """One pass of the frozen high level over every frame, through the policy's own preprocessor."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
+
+    from .processor_hiervla import make_hiervla_pre_post_processors
+
+    cfg = policy.config
+    dataset = LeRobotDataset(dataset_meta.repo_id, root=dataset_meta.root)
+    preprocessor, _ = make_hiervla_pre_post_processors(cfg, dataset_stats)
+    loader = torch.utils.data.DataLoader(
+        dataset, batch_size=cfg.skill_cache_batch_size, shuffle=False, num_workers=min(2, os.cpu_count() or 1)
+    )
+    z_all = torch.full((n_frames, cfg.skill_dim), float("nan"))
+    was_training = policy.high_level.training
+    policy.high_level.eval()
+    logging.info("HierVLA: computing the frozen high level's z for %d frames (once)", n_frames)
+    for raw in loader:
+        batch = preprocessor(raw)
+        z = policy.high_level(
+            [batch[cfg.side_camera_key], batch[cfg.wrist_camera_key]],
+            batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK], batch[OBS_STATE],
+        )
+        z_all[batch["index"].long().cpu() - first_index] = z.float().cpu()
+    policy.high_level.train(was_training)
+    if torch.isnan(z_all).any():
+        raise RuntimeError("skill cache: some dataset frames were not visited; is the dataset complete?")
+    return z_all
