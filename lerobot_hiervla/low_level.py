@@ -84,12 +84,20 @@ class FlowDenoiser(nn.Module):
         self.action_out = nn.Linear(dim, action_dim)
         self.dim = dim
 
-    def forward(self, cond: Tensor, x_t: Tensor, t: Tensor) -> Tensor:
-        """cond (B, C, D), x_t (B, T, A), t (B,) -> velocity (B, T, A)."""
+    def forward(self, cond: Tensor, x_t: Tensor, t: Tensor, action_is_pad: Tensor | None = None) -> Tensor:
+        """cond (B, C, D), x_t (B, T, A), t (B,) -> velocity (B, T, A).
+
+        action_is_pad (B, T): steps past an episode's end are hidden from attention, so what the dataset
+        put there cannot leak into the real steps' predictions.
+        """
         t_emb = create_sinusoidal_pos_embedding(t, self.dim, min_period=4e-3, max_period=4.0, device=t.device)
         t_tok = self.flow_time(t_emb.to(cond.dtype))[:, None]  # (B, 1, D)
         act = self.action_in(x_t) + self.action_pos  # (B, T, D)
-        h = self.blocks(torch.cat([cond, t_tok, act], dim=1))  # (B, C + 1 + T, D)
+        mask = None
+        if action_is_pad is not None:
+            visible = torch.zeros(cond.shape[0], cond.shape[1] + 1, dtype=torch.bool, device=cond.device)
+            mask = torch.cat([visible, action_is_pad.bool()], dim=1)  # (B, C + 1 + T), True = hidden
+        h = self.blocks(torch.cat([cond, t_tok, act], dim=1), src_key_padding_mask=mask)  # (B, C + 1 + T, D)
         return self.action_out(self.norm(h[:, -x_t.shape[1]:]))
 
 
@@ -129,7 +137,7 @@ class LowLevelPolicy(nn.Module):
             dim=1,
         )
 
-    def loss_terms(self, cond: Tensor, actions: Tensor) -> tuple[Tensor, Tensor]:
+    def loss_terms(self, cond: Tensor, actions: Tensor, action_is_pad: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """Predicted and target velocities for a random flow time. actions (B, T, A) normalised."""
         b = actions.shape[0]
         noise = sample_noise(actions.shape, actions.device)
@@ -138,7 +146,7 @@ class LowLevelPolicy(nn.Module):
             beta=self.config.time_sampling_beta_beta, scale=0.999, offset=0.001,
         )
         x_t = t[:, None, None] * noise + (1 - t[:, None, None]) * actions
-        return self.denoiser(cond, x_t, t), noise - actions
+        return self.denoiser(cond, x_t, t, action_is_pad), noise - actions
 
     def sample(self, cond: Tensor, noise: Tensor | None = None, denoiser: nn.Module | None = None) -> Tensor:
         """Euler-integrate from noise to an action chunk (B, T, A). `denoiser`: e.g. a compiled copy."""

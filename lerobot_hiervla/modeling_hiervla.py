@@ -95,6 +95,14 @@ class HierVLAPolicy(PreTrainedPolicy):
             pretrained_name_or_path, config=config, strict=strict, _weights_from_checkpoint=True, **kwargs
         )
 
+    def generate_model_card(self, *args, **kwargs):
+        """LeRobot's card plus what a user of this policy needs: install, both stages, LIBERO eval."""
+        from .model_card import hiervla_card_section
+
+        card = super().generate_model_card(*args, **kwargs)
+        card.text = card.text + hiervla_card_section(self.config)
+        return card
+
     def get_optim_params(self):
         # Frozen parts (VLM towers; the whole high level in stage 2) never reach the optimizer.
         return [p for p in self.parameters() if p.requires_grad]
@@ -203,8 +211,9 @@ class HierVLAPolicy(PreTrainedPolicy):
         waypoints = self.waypoint_decoder(z, history, k_dev, cfg.waypoint_query_times)
         pose, grip = waypoint_losses(waypoints, targets, cfg.eef_pose_dims)
         cond = self.low_level.condition(batch[cfg.wrist_camera_key], batch[OBS_STATE], k_dev, waypoints)
-        v_pred, v_target = self.low_level.loss_terms(cond, batch[ACTION])
-        flow = masked_flow_loss(v_pred, v_target, batch.get("action_is_pad"))
+        pad = batch.get("action_is_pad")
+        v_pred, v_target = self.low_level.loss_terms(cond, batch[ACTION], pad)
+        flow = masked_flow_loss(v_pred, v_target, pad)
         return {"flow_loss": flow, "waypoint_pose_loss": pose, "waypoint_gripper_loss": grip}
 
     def _control_skill(self, batch) -> tuple[Tensor, Tensor]:

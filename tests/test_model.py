@@ -1,0 +1,318 @@
+"""Policy behaviour: targets, losses, stages, caching, inference counters, save/load, bad input."""
+
+import math
+
+import pytest
+import torch
+from helpers import make_tiny_policy, preprocess, tiny_config, train_batch
+
+from lerobot_hiervla.future_states import StateTable
+
+FRAMES = [0, 3, 17, 29, 30, 44, 61, 77, 90, 95, 110, 119]
+
+
+def test_future_state_lookup_equals_dataset_rows(tiny_dataset):
+    table = StateTable.from_dataset_root(tiny_dataset.root)
+    assert len(table) == tiny_dataset.num_frames
+    index = torch.tensor(FRAMES)
+    offsets = torch.tensor([-4, -1, 0, 1, 5, 10, 40])
+    states, valid = table.gather(index, offsets)
+    for b, i in enumerate(FRAMES):
+        ep = int(tiny_dataset[i]["episode_index"])
+        ep_from = int(tiny_dataset.meta.episodes["dataset_from_index"][ep])
+        ep_to = int(tiny_dataset.meta.episodes["dataset_to_index"][ep]) - 1
+        for o_idx, o in enumerate(offsets.tolist()):
+            j = min(max(i + o, ep_from), ep_to)  # clamped to the episode, as LeRobot clamps deltas
+            torch.testing.assert_close(states[b, o_idx], tiny_dataset[j]["observation.state"], rtol=0, atol=0)
+            assert bool(valid[b, o_idx]) == (ep_from <= i + o <= ep_to)
+
+
+def test_waypoint_targets_and_shapes(tiny_vlm, tiny_dataset):
+    cfg = tiny_config(tiny_vlm)
+    policy = make_tiny_policy(cfg, tiny_dataset)
+    batch = train_batch(cfg, tiny_dataset, FRAMES[:4])
+    targets, _ = policy._lookup(batch["index"], torch.tensor(cfg.waypoint_query_times))
+    assert targets.shape == (4, len(cfg.waypoint_query_times), 8)
+    # Target = the dataset's own state at t + q, normalised exactly like the preprocessor normalises.
+    q = cfg.waypoint_query_times[-1]
+    for b, i in enumerate(FRAMES[:4]):
+        raw = torch.utils.data.default_collate([tiny_dataset[min(i + q, 29)]])
+        expected = preprocess(cfg, tiny_dataset, raw)["observation.state"][0]
+        torch.testing.assert_close(targets[b, -1], expected, rtol=1e-5, atol=1e-5)
+    z = torch.nn.functional.normalize(torch.randn(4, cfg.skill_dim), dim=-1)
+    history = torch.randn(4, cfg.eef_history_length, 8)
+    out = policy.waypoint_decoder(z, history, torch.tensor([0, 1, 2, 3]), cfg.waypoint_query_times)
+    assert out.shape == (4, len(cfg.waypoint_query_times), 8)
+
+
+def test_different_instruction_changes_z(tiny_vlm, tiny_dataset):
+    cfg = tiny_config(tiny_vlm)
+    policy = make_tiny_policy(cfg, tiny_dataset).eval()
+    raw = torch.utils.data.default_collate([tiny_dataset[0], tiny_dataset[0]])
+    raw["task"] = ["put the black bowl on the plate", "open the top drawer of the cabinet"]
+    batch = preprocess(cfg, tiny_dataset, raw)
+    with torch.no_grad():
+        z = policy._skill(batch)
+    assert z.shape == (2, cfg.skill_dim)
+    torch.testing.assert_close(z.norm(dim=-1), torch.ones(2))
+    assert (z[0] - z[1]).abs().max() > 1e-4
+
+
+def test_flow_loss_falls_on_a_fixed_batch(tiny_vlm, tiny_dataset, stage1_checkpoint):
+    cfg = tiny_config(tiny_vlm, stage="control", skill_checkpoint=str(stage1_checkpoint))
+    policy = make_tiny_policy(cfg, tiny_dataset)
+    batch = train_batch(cfg, tiny_dataset, FRAMES)
+    opt = torch.optim.AdamW(policy.get_optim_params(), lr=3e-3)
+    losses = []
+    for _ in range(40):
+        torch.manual_seed(0)  # same noise, flow times and k: a fixed objective
+        loss, logs = policy.forward(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(logs["flow_loss"])
+    assert losses[-1] < 0.5 * losses[0], losses
+
+
+def test_padded_actions_do_not_move_the_policy_loss(tiny_vlm, tiny_dataset, stage1_checkpoint):
+    cfg = tiny_config(tiny_vlm, stage="control", skill_checkpoint=str(stage1_checkpoint))
+    policy = make_tiny_policy(cfg, tiny_dataset)
+    batch = train_batch(cfg, tiny_dataset, [27, 28, 29])  # chunks run past the episode end
+    assert batch["action_is_pad"].any()
+    garbage = dict(batch)
+    garbage["action"] = batch["action"].masked_fill(batch["action_is_pad"][..., None], 1e4)
+    policy.forward(batch)  # builds the skill cache first (its DataLoader draws from the global RNG)
+    torch.manual_seed(1)
+    a, _ = policy.forward(batch)
+    torch.manual_seed(1)
+    b, _ = policy.forward(garbage)
+    torch.testing.assert_close(a, b)
+
+
+def test_skill_stage_logs_every_component_as_float(tiny_vlm, tiny_dataset):
+    cfg = tiny_config(tiny_vlm, stage="skill")
+    policy = make_tiny_policy(cfg, tiny_dataset)
+    loss, logs = policy.forward(train_batch(cfg, tiny_dataset, FRAMES))
+    for key in ("snn_loss", "waypoint_pose_loss", "waypoint_gripper_loss", "loss"):
+        assert isinstance(logs[key], float)
+    loss.backward()
+    assert policy.high_level.skill_encoder.head[-1].weight.grad is not None
+    assert policy.high_level.vlm.vision_model.embeddings.patch_embedding.weight.grad is None  # frozen
+    trainable = {id(p) for p in policy.get_optim_params()}
+    assert all(id(p) not in trainable for p in policy.high_level.vlm.vision_model.parameters())
+
+
+def test_joint_stage_trains_high_and_low_level(tiny_vlm, tiny_dataset):
+    cfg = tiny_config(tiny_vlm, stage="joint")
+    policy = make_tiny_policy(cfg, tiny_dataset)
+    loss, logs = policy.forward(train_batch(cfg, tiny_dataset, FRAMES))
+    assert {"snn_loss", "flow_loss", "waypoint_pose_loss"} <= set(logs)
+    loss.backward()
+    assert policy.high_level.skill_encoder.head[-1].weight.grad.abs().sum() > 0
+    assert policy.low_level.denoiser.action_out.weight.grad.abs().sum() > 0
+
+
+def test_stage2_leaves_every_high_level_weight_unchanged(tiny_vlm, tiny_dataset, stage1_checkpoint):
+    from safetensors.torch import load_file
+
+    cfg = tiny_config(tiny_vlm, stage="control", skill_checkpoint=str(stage1_checkpoint))
+    policy = make_tiny_policy(cfg, tiny_dataset)
+    stage1 = load_file(str(stage1_checkpoint / "model.safetensors"))
+    for k, v in policy.high_level.state_dict().items():  # loaded from stage 1 ...
+        torch.testing.assert_close(v, stage1[f"high_level.{k}"], rtol=0, atol=0)
+    before = {k: v.clone() for k, v in policy.high_level.state_dict().items()}
+    trainable = {id(p) for p in policy.get_optim_params()}
+    assert all(id(p) not in trainable for p in policy.high_level.parameters())
+    opt = torch.optim.AdamW(policy.get_optim_params(), lr=1e-2)
+    policy.train()
+    assert not policy.high_level.training  # frozen parts stay in eval mode
+    for _ in range(3):
+        loss, _ = policy.forward(train_batch(cfg, tiny_dataset, FRAMES))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    for k, v in policy.high_level.state_dict().items():  # ... and never moved
+        torch.testing.assert_close(v, before[k], rtol=0, atol=0)
+
+
+def test_skill_cache_equals_direct_high_level_and_is_reused(tiny_vlm, tiny_dataset, stage1_checkpoint, tmp_path):
+    cfg = tiny_config(tiny_vlm, stage="control", skill_checkpoint=str(stage1_checkpoint),
+                      skill_cache_dir=str(tmp_path))
+    policy = make_tiny_policy(cfg, tiny_dataset)
+    policy.forward(train_batch(cfg, tiny_dataset, FRAMES[:2]))
+    cache = policy._skill_cache
+    assert cache.z.shape == (tiny_dataset.num_frames, cfg.skill_dim)
+    batch = preprocess(cfg, tiny_dataset, torch.utils.data.default_collate([tiny_dataset[i] for i in FRAMES]))
+    with torch.no_grad():
+        direct = policy._skill(batch)
+    torch.testing.assert_close(cache.lookup(torch.tensor(FRAMES)), direct, rtol=1e-4, atol=1e-5)
+    files = list(tmp_path.glob("*.safetensors"))
+    assert len(files) == 1
+    # A second run with the same checkpoint + dataset + settings hits the cache ...
+    again = make_tiny_policy(tiny_config(tiny_vlm, stage="control", skill_checkpoint=str(stage1_checkpoint),
+                                         skill_cache_dir=str(tmp_path)), tiny_dataset)
+    again.forward(train_batch(cfg, tiny_dataset, FRAMES[:2]))
+    assert again._skill_cache.path == files[0]
+    # ... a changed stage-1 checkpoint gives another key: the cache is invalidated, not reused.
+    import shutil
+
+    from safetensors.torch import load_file, save_file
+
+    from lerobot_hiervla.skill_cache import cache_key
+
+    changed = tmp_path / "changed_stage1"
+    shutil.copytree(stage1_checkpoint, changed)
+    state = load_file(str(changed / "model.safetensors"))
+    state["high_level.skill_encoder.query"] += 0.1
+    save_file(state, str(changed / "model.safetensors"))
+    other = make_tiny_policy(tiny_config(tiny_vlm, stage="control", skill_checkpoint=str(changed),
+                                         skill_cache_dir=str(tmp_path)), tiny_dataset)
+    assert cache_key(other, tiny_dataset.root) != files[0].stem
+    assert cache_key(again, tiny_dataset.root) == files[0].stem
+
+
+def test_control_stage_without_cache_runs_the_frozen_vlm(tiny_vlm, tiny_dataset, stage1_checkpoint):
+    cfg = tiny_config(tiny_vlm, stage="control", skill_checkpoint=str(stage1_checkpoint), use_skill_cache=False)
+    policy = make_tiny_policy(cfg, tiny_dataset)
+    calls = []
+    policy.high_level.vlm.text_model.register_forward_hook(lambda *a: calls.append(1))
+    loss, logs = policy.forward(train_batch(cfg, tiny_dataset, FRAMES[:4]))
+    assert len(calls) == 1 and math.isfinite(logs["flow_loss"])
+
+
+def _obs(cfg, tiny_dataset, frames):
+    batch = preprocess(cfg, tiny_dataset, torch.utils.data.default_collate([tiny_dataset[i] for i in frames]))
+    return {k: v for k, v in batch.items() if k.startswith("observation")}
+
+
+@pytest.mark.parametrize("n_action_steps", [1, 2, 3, 5, 10])
+def test_vlm_runs_once_per_skill_horizon(tiny_vlm, tiny_dataset, n_action_steps):
+    cfg = tiny_config(tiny_vlm, n_action_steps=n_action_steps, chunk_size=10, skill_horizon=4)
+    policy = make_tiny_policy(cfg, tiny_dataset).eval()
+    vlm_forward = []
+    policy.high_level.vlm.text_model.register_forward_hook(lambda *a: vlm_forward.append(1))
+    obs = _obs(cfg, tiny_dataset, [0, 40])  # batch of 2 envs
+    for episode_len in (13, 8):
+        policy.reset()
+        policy.reset_counters()
+        vlm_forward.clear()
+        for _ in range(episode_len):
+            action = policy.select_action(obs)
+            assert action.shape == (2, 7)
+        horizons = [min(4, episode_len - s) for s in range(0, episode_len, 4)]
+        assert len(vlm_forward) == policy.vlm_calls == math.ceil(episode_len / 4)
+        assert policy.low_level_calls == sum(math.ceil(h / n_action_steps) for h in horizons)
+
+
+def test_select_action_handles_eval_sized_images(tiny_vlm, tiny_dataset):
+    cfg = tiny_config(tiny_vlm)
+    policy = make_tiny_policy(cfg, tiny_dataset).eval()
+    obs = _obs(cfg, tiny_dataset, [0])
+    for key in (cfg.side_camera_key, cfg.wrist_camera_key):  # lerobot-eval's LIBERO images: 360 x 360
+        obs[key] = torch.nn.functional.interpolate(obs[key], size=(360, 360))
+    assert torch.isfinite(policy.select_action(obs)).all()
+
+
+def test_save_load_is_bit_exact_and_strict(tiny_vlm, tiny_dataset, tmp_path):
+    from lerobot_hiervla.modeling_hiervla import HierVLAPolicy
+
+    cfg = tiny_config(tiny_vlm)
+    policy = make_tiny_policy(cfg, tiny_dataset).eval()
+    policy.save_pretrained(tmp_path / "ckpt")
+    loaded = HierVLAPolicy.from_pretrained(tmp_path / "ckpt")
+    a, b = policy.state_dict(), loaded.state_dict()
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    obs = _obs(cfg, tiny_dataset, [5])
+    torch.manual_seed(3)
+    x = policy.select_action(obs)
+    torch.manual_seed(3)
+    y = loaded.select_action(obs)
+    assert torch.equal(x, y)
+    # Strict: a checkpoint missing a tensor is an error, never a silently random part.
+    from safetensors.torch import load_file, save_file
+
+    state = load_file(str(tmp_path / "ckpt" / "model.safetensors"))
+    state.pop("low_level.denoiser.action_out.weight")
+    save_file(state, str(tmp_path / "ckpt" / "model.safetensors"))
+    with pytest.raises(RuntimeError, match="action_out"):
+        HierVLAPolicy.from_pretrained(tmp_path / "ckpt")
+
+
+def test_model_card_tells_how_to_use(tiny_vlm, tiny_dataset, monkeypatch):
+    from huggingface_hub import ModelCard
+
+    # LeRobot validates the card's YAML against the hub at push time; no hub here, so skip that call.
+    monkeypatch.setattr(ModelCard, "validate", lambda self, *a, **k: None)
+    cfg = tiny_config(tiny_vlm, repo_id="me/hiervla_libero")
+    policy = make_tiny_policy(cfg, tiny_dataset)
+    card = str(policy.generate_model_card("local/data", "hiervla", None, None))
+    for needle in ("pip install lerobot_policy_hiervla", "--policy.stage=skill", "--policy.stage=control",
+                   "lerobot-eval --policy.path=me/hiervla_libero", "--env.type=libero"):
+        assert needle in card, needle
+
+
+# ---------------------------------------------------------------------------- bad input, early errors
+def test_missing_camera_key_names_it(tiny_vlm, tiny_dataset):
+    cfg = tiny_config(tiny_vlm)
+    policy = make_tiny_policy(cfg, tiny_dataset).eval()
+    obs = _obs(cfg, tiny_dataset, [0])
+    obs.pop("observation.images.image2")
+    with pytest.raises(KeyError, match=r"observation\.images\.image2.*rename_map"):
+        policy.select_action(obs)
+    raw = torch.utils.data.default_collate([tiny_dataset[0]])
+    raw.pop("observation.images.image2")
+    with pytest.raises(KeyError, match=r"observation\.images\.image2"):
+        preprocess(cfg, tiny_dataset, raw)
+
+
+def test_wrong_state_and_action_dims_are_named(tiny_vlm, tiny_dataset):
+    cfg = tiny_config(tiny_vlm)
+    policy = make_tiny_policy(cfg, tiny_dataset)
+    obs = _obs(cfg, tiny_dataset, [0])
+    obs["observation.state"] = obs["observation.state"][:, :7]
+    with pytest.raises(ValueError, match=r"observation\.state.*7.*8"):
+        policy.select_action(obs)
+    batch = train_batch(cfg, tiny_dataset, [0, 1])
+    batch["action"] = batch["action"][..., :6]
+    with pytest.raises(ValueError, match="'action' must be"):
+        policy.forward(batch)
+    raw = torch.utils.data.default_collate([tiny_dataset[0]])
+    raw["observation.state"] = raw["observation.state"][:, :7]
+    with pytest.raises(ValueError, match="observation.state"):
+        preprocess(cfg, tiny_dataset, raw)
+
+
+def test_missing_task_is_named(tiny_vlm, tiny_dataset):
+    cfg = tiny_config(tiny_vlm)
+    make_tiny_policy(cfg, tiny_dataset)
+    raw = torch.utils.data.default_collate([tiny_dataset[0]])
+    raw.pop("task")
+    with pytest.raises(KeyError, match="'task'"):
+        preprocess(cfg, tiny_dataset, raw)
+
+
+def test_control_stage_requires_a_matching_checkpoint(tiny_vlm, tiny_dataset, stage1_checkpoint, tmp_path):
+    with pytest.raises(ValueError, match="skill_checkpoint"):
+        tiny_config(tiny_vlm, stage="control")
+    with pytest.raises(FileNotFoundError, match="pretrained_model"):
+        make_tiny_policy(tiny_config(tiny_vlm, stage="control", skill_checkpoint=str(tmp_path)), tiny_dataset)
+    with pytest.raises(ValueError, match=r"skill_dim: checkpoint 16 vs this run 24"):
+        make_tiny_policy(tiny_config(tiny_vlm, stage="control", skill_checkpoint=str(stage1_checkpoint),
+                                     skill_dim=24), tiny_dataset)
+    other_vlm = tmp_path / "other_vlm"
+    import shutil
+
+    shutil.copytree(tiny_vlm, other_vlm)
+    with pytest.raises(ValueError, match="vlm_model_name"):
+        make_tiny_policy(tiny_config(other_vlm, stage="control", skill_checkpoint=str(stage1_checkpoint)),
+                         tiny_dataset)
+
+
+def test_unsupported_vlm_is_refused(tmp_path, tiny_dataset):
+    from transformers import LlamaConfig
+
+    LlamaConfig(hidden_size=32, num_hidden_layers=1, num_attention_heads=2, vocab_size=300).save_pretrained(tmp_path)
+    with pytest.raises(ValueError, match="SmolVLM"):
+        make_tiny_policy(tiny_config(tmp_path), tiny_dataset)
