@@ -1,0 +1,87 @@
+"""The real CLIs: lerobot-train (stage 1, stage 2) and lerobot-eval on a LIBERO env, in subprocesses."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+BIN = Path(sys.executable).parent
+TINY_FLAGS = [
+    "--policy.num_vlm_layers=2", "--policy.skill_dim=16", "--policy.skill_encoder_dim=32",
+    "--policy.skill_encoder_heads=4", "--policy.low_level_dim=32", "--policy.low_level_layers=1",
+    "--policy.low_level_heads=2", "--policy.wrist_image_size=32", "--policy.tokenizer_max_length=16",
+    "--policy.skill_horizon=4", "--policy.chunk_size=4", "--policy.device=cpu",
+]
+
+
+def run(cmd, env=None, timeout=900):
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, stdin=subprocess.DEVNULL,
+                         env={**os.environ, **(env or {})})
+    assert out.returncode == 0, f"{' '.join(map(str, cmd))}\n{(out.stdout + out.stderr)[-4000:]}"
+    return out.stdout + out.stderr
+
+
+def train(stage, tiny_vlm, tiny_dataset, out_dir, extra=()):
+    log = run([BIN / "lerobot-train", "--policy.type=hiervla", f"--policy.stage={stage}",
+               f"--policy.vlm_model_name={tiny_vlm}", *TINY_FLAGS, *extra,
+               f"--dataset.repo_id={tiny_dataset.repo_id}", f"--dataset.root={tiny_dataset.root}",
+               "--steps=3", "--batch_size=4", "--log_freq=1", "--save_freq=3", "--num_workers=0",
+               "--wandb.enable=false", f"--output_dir={out_dir}"])
+    ckpt = out_dir / "checkpoints" / "last" / "pretrained_model"
+    assert (ckpt / "model.safetensors").is_file() and (ckpt / "policy_preprocessor.json").is_file()
+    return ckpt, log
+
+
+@pytest.mark.slow
+@pytest.mark.sim
+def test_train_both_stages_then_eval_on_libero(tiny_vlm, tiny_dataset, tmp_path):
+    s1, log1 = train("skill", tiny_vlm, tiny_dataset, tmp_path / "s1")
+    assert "snn_loss:" in log1 and "waypoint_pose_loss:" in log1  # every component reaches the log
+    s2, log2 = train("control", tiny_vlm, tiny_dataset, tmp_path / "s2", [f"--policy.skill_checkpoint={s1}"])
+    assert "flow_loss:" in log2
+    assert json.loads((s2 / "config.json").read_text())["stage"] == "control"
+    stats = tmp_path / "stats.json"
+    log3 = run([BIN / "lerobot-eval", f"--policy.path={s2}", "--policy.device=cpu", "--env.type=libero",
+                "--env.task=libero_spatial", "--env.task_ids=[0]", "--env.episode_length=10",
+                "--eval.n_episodes=1", "--eval.batch_size=1", f"--output_dir={tmp_path / 'eval'}"],
+               env={"HIERVLA_STATS_PATH": str(stats)})
+    info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
+    assert info["overall"]["n_episodes"] == 1 and "pc_success" in info["overall"], log3[-2000:]
+    episode = json.loads(stats.read_text())["episodes"][-1]
+    assert episode["steps"] == 10
+    assert episode["vlm_calls"] == 3  # ceil(10 / skill_horizon=4)
+    assert episode["low_level_calls"] == 10  # n_action_steps = 1
+
+
+def test_push_to_hub_uploads_weights_config_and_card(tiny_vlm, tiny_dataset, tmp_path, monkeypatch):
+    """The hub is unreachable here: capture what LeRobot's push would upload instead of sending it."""
+    from types import SimpleNamespace
+
+    from helpers import make_tiny_policy, tiny_config
+    from huggingface_hub import HfApi, ModelCard
+
+    uploaded = {}
+
+    def fake_upload_folder(self, *, folder_path, allow_patterns, **kw):
+        uploaded["files"] = sorted(p.name for p in Path(folder_path).iterdir())
+        uploaded["card"] = (Path(folder_path) / "README.md").read_text()
+        uploaded["patterns"] = allow_patterns
+        return SimpleNamespace(repo_url=SimpleNamespace(url="https://example.invalid/me/hiervla"))
+
+    monkeypatch.setattr(HfApi, "create_repo", lambda self, repo_id, **kw: SimpleNamespace(repo_id=repo_id))
+    monkeypatch.setattr(HfApi, "upload_folder", fake_upload_folder)
+    monkeypatch.setattr(ModelCard, "validate", lambda self, *a, **k: None)
+    cfg = tiny_config(tiny_vlm, repo_id="me/hiervla", push_to_hub=True)
+    policy = make_tiny_policy(cfg, tiny_dataset)
+    from lerobot.configs.default import DatasetConfig
+    from lerobot.configs.train import TrainPipelineConfig
+
+    train_cfg = TrainPipelineConfig(dataset=DatasetConfig(repo_id=tiny_dataset.repo_id, root=str(tiny_dataset.root)),
+                                    policy=cfg, output_dir=tmp_path / "out", steps=3)
+    policy.push_model_to_hub(train_cfg, dataset_meta=tiny_dataset.meta)
+    assert {"config.json", "model.safetensors", "README.md", "train_config.json"} <= set(uploaded["files"])
+    assert "lerobot-eval --policy.path=me/hiervla" in uploaded["card"]
+    assert "*.safetensors" in uploaded["patterns"] and "*.json" in uploaded["patterns"]
