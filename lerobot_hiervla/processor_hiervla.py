@@ -73,6 +73,36 @@ class HierVLAInputCheckStep(ProcessorStep):
         return features
 
 
+@ProcessorStepRegistry.register(name="hiervla_tokenizer")
+@dataclass
+class CachedTokenizerStep(TokenizerProcessorStep):
+    """LeRobot's tokenizer step, memoised per instruction batch.
+
+    In an episode the instruction never changes, yet the preprocessor runs every control step; the cache
+    turns each repeat into a dict lookup. Entries are tensors nobody mutates downstream (the device step
+    copies when it moves them). Bounded, since training batches mix instructions.
+    """
+
+    cache_size: int = 256
+
+    def __post_init__(self):
+        super().__post_init__()
+        self._cache: dict[tuple[str, ...], dict[str, torch.Tensor]] = {}
+
+    def _tokenize_text(self, text):
+        key = (text,) if isinstance(text, str) else tuple(text)
+        hit = self._cache.get(key)
+        if hit is None:
+            hit = super()._tokenize_text(text)
+            if len(self._cache) >= self.cache_size:
+                self._cache.pop(next(iter(self._cache)))
+            self._cache[key] = hit
+        return hit
+
+    def get_config(self) -> dict[str, Any]:
+        return {**super().get_config(), "cache_size": self.cache_size}
+
+
 def make_hiervla_pre_post_processors(
     config: HierVLAConfig,
     dataset_stats: dict[str, dict[str, torch.Tensor]] | None = None,
@@ -90,7 +120,7 @@ def make_hiervla_pre_post_processors(
             state_dim=state.shape[0] if state is not None else 0,
         ),
         # A tokenizer *name*, never a live object: the step must serialise to JSON for the hub.
-        TokenizerProcessorStep(
+        CachedTokenizerStep(
             tokenizer_name=config.vlm_model_name,
             max_length=config.tokenizer_max_length,
             padding="max_length",

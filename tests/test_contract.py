@@ -43,9 +43,10 @@ def test_get_policy_class_and_processor_factory(tiny_vlm, tiny_dataset):
     cfg = tiny_config(tiny_vlm)
     make_tiny_policy(cfg, tiny_dataset)  # fills input/output features like lerobot-train
     pre, post = make_pre_post_processors(cfg, dataset_stats=tiny_dataset.meta.stats)
-    names = [type(s).__name__ for s in pre.steps]
-    assert "HierVLAInputCheckStep" in names and "TokenizerProcessorStep" in names
+    from lerobot.processor import TokenizerProcessorStep
+
     assert any(isinstance(s, HierVLAInputCheckStep) for s in pre.steps)
+    assert any(isinstance(s, TokenizerProcessorStep) for s in pre.steps)
     assert [type(s).__name__ for s in post.steps] == ["UnnormalizerProcessorStep", "DeviceProcessorStep"]
 
 
@@ -80,3 +81,18 @@ def test_preprocessor_tokenises_task(tiny_vlm, tiny_dataset):
     assert tokens.shape == (2, cfg.tokenizer_max_length)
     assert not torch.equal(tokens[0], tokens[1])  # two different instructions
     assert "index" in batch  # kept for the future-state lookup
+
+
+def test_cached_tokenizer_matches_lerobots_and_memoises(tiny_vlm):
+    from lerobot.processor import TokenizerProcessorStep
+
+    from lerobot_hiervla.processor_hiervla import CachedTokenizerStep
+
+    kw = dict(tokenizer_name=str(tiny_vlm), max_length=16, padding="max_length", padding_side="right")
+    cached, plain = CachedTokenizerStep(**kw), TokenizerProcessorStep(**kw)
+    texts = ["put the bowl on the plate", "open the drawer"]
+    first = cached._tokenize_text(texts)
+    for key in ("input_ids", "attention_mask"):
+        assert torch.equal(first[key], plain._tokenize_text(texts)[key])
+    assert cached._tokenize_text(list(texts)) is first  # a repeat is a lookup, not a tokenisation
+    assert cached._tokenize_text(texts[:1]) is not first
