@@ -102,7 +102,7 @@ def test_cli_tiny_end_to_end(tmp_path):
     assert h10["n_steps"] >= 3 * 10 and h10["vlm_calls_episode"] == (h10["n_steps"] + h10["n_warmup"]) // 10
     assert h10["low_level_calls_episode"] == h10["n_steps"] + h10["n_warmup"]
     assert hier["inference"]["H=10,n_action_steps=10"]["low_level_calls_episode"] == 4
-    assert set(hier["floor"]) == {"H=5", "H=10"} and all(_pos(f["floor_s"]) for f in hier["floor"].values())
+    assert set(hier["floor"]) == {"H=1", "H=5", "H=10"} and all(_pos(f["floor_s"]) for f in hier["floor"].values())
     tr = hier["training"]
     assert _pos(tr["stage2_cached"]["samples_per_s"]) and _pos(tr["stage2_no_cache"]["samples_per_s"])
     assert tr["cache_build"]["path"] and os.path.isfile(tr["cache_build"]["path"])

@@ -160,7 +160,7 @@ def test_lerobot_train_one_step_on_demos(demos, tmp_path):
     cmd = [str(exe) if exe.exists() else "lerobot-train", "--policy.type=hiervla",
            f"--policy.vlm_model_name={vlm}", "--policy.push_to_hub=false", "--policy.device=cpu",
            f"--dataset.repo_id={REPO_ID}", f"--dataset.root={root}", "--steps=1", "--batch_size=2",
-           "--num_workers=0", "--save_checkpoint=false", "--eval_freq=0", "--log_freq=1",
+           "--num_workers=0", "--save_checkpoint=false", "--log_freq=1",
            "--wandb.enable=false", f"--output_dir={tmp_path / 'train'}"]
     try:  # the tests' tiny sizes, when the lead's helper is there
         from helpers import TINY

@@ -1,0 +1,211 @@
+"""`hiervla-bench`: HierVLA vs LeRobot's SmolVLA and Diffusion Policy, on this machine, in one run.
+
+    hiervla-bench --quick --json outputs/bench.json            # a few minutes on a 2-core CPU
+    hiervla-bench --json out.json --plot docs/latency_vs_horizon.png --doc docs/benchmarks.md
+
+Every model is random-initialised at its published size (no downloads: the SmolVLM2-500M architecture
+comes from a config-only folder). Batch 1, two 256² cameras (LIBERO), 8-d state, 7-d actions, torch
+threads pinned (`--threads`, default 2). The JSON holds every number plus a top-level `ratios` object;
+`--tiny` shrinks every model (harness smoke test only: its numbers mean nothing).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+RATIO_TARGETS = {"step_latency_vs_smolvla": ("<=", 0.125), "step_latency_vs_floor": ("<=", 1.15),
+                 "stage2_samples_per_s_vs_smolvla": (">=", 20.0)}
+ALL_POLICIES = ("hiervla", "smolvla", "diffusion_ddim10", "diffusion_ddpm100", "pi05")
+
+
+def make_plan(quick: bool, tiny: bool) -> dict:
+    """How many steps/batches each measurement times. Values: {n_action_steps: timed backbone calls}."""
+    if tiny:
+        base = dict(warmup_chunks=1, train_iters=2, train_warmup=1, train_batch=2, episode_len=300)
+        return {"smolvla": {**base, "chunks": {1: 3, 10: 2}}, "diffusion_ddim10": {**base, "chunks": {1: 3, 10: 2}},
+                "diffusion_ddpm100": {**base, "chunks": {1: 2}, "train_iters": 0},
+                "hiervla": {**base, "horizons": [5, 10], "horizons_timed": 3, "n_action_steps": [1, 10],
+                            "floor_iters": 3, "cache_frames": 8}}
+    base = dict(warmup_chunks=1, train_warmup=1, train_batch=8, episode_len=300)
+    if quick:
+        return {"smolvla": {**base, "chunks": {1: 5, 10: 3}, "train_iters": 2},
+                "diffusion_ddim10": {**base, "chunks": {1: 5, 10: 3}, "train_iters": 3},
+                # DDPM-100 is ~29 s per call here: no warm-up in --quick (it runs right after DDIM, whose UNet
+                # has the same shapes, so kernels and allocator are already warm).
+                "diffusion_ddpm100": {**base, "chunks": {1: 2}, "train_iters": 0, "warmup_chunks": 0},
+                "hiervla": {**base, "horizons": [5, 10, 20, 50], "horizons_timed": 3, "n_action_steps": [1, 10],
+                            "train_iters": 10, "floor_iters": 5, "cache_frames": 16}}
+    return {"smolvla": {**base, "chunks": {1: 20, 10: 10}, "train_iters": 5},
+            "diffusion_ddim10": {**base, "chunks": {1: 20, 10: 10}, "train_iters": 8},
+            "diffusion_ddpm100": {**base, "chunks": {1: 5, 10: 3}, "train_iters": 0},
+            "hiervla": {**base, "horizons": [5, 10, 20, 50], "horizons_timed": 6, "n_action_steps": [1, 10],
+                        "train_iters": 30, "floor_iters": 15, "cache_frames": 64}}
+
+
+def _get(d: dict, *path, default=None):
+    for p in path:
+        if not isinstance(d, dict) or p not in d:
+            return default
+        d = d[p]
+    return d
+
+
+def compute_ratios(res: dict) -> dict:
+    """The issue's three ratios (+ mean-based companions). Missing inputs give None, never a made-up number."""
+    pol = res["policies"]
+    smol_step = _get(pol, "smolvla", "inference", "n_action_steps=1")
+    hier_step = _get(pol, "hiervla", "inference", "H=10,n_action_steps=1")
+    floor = _get(pol, "hiervla", "floor", "H=10")
+    smol_train = _get(pol, "smolvla", "training", "samples_per_s")
+    hier_train = _get(pol, "hiervla", "training", "stage2_cached", "samples_per_s")
+
+    def div(a, b):
+        return a / b if a is not None and b else None
+
+    ratios = {
+        "step_latency_vs_smolvla": div(_get(hier_step or {}, "median_s"), _get(smol_step or {}, "median_s")),
+        "step_latency_vs_smolvla_mean": div(_get(hier_step or {}, "mean_s"), _get(smol_step or {}, "mean_s")),
+        "step_latency_vs_floor": div(_get(hier_step or {}, "mean_s"), _get(floor or {}, "floor_s")),
+        "step_latency_vs_floor_median": div(_get(hier_step or {}, "median_s"), _get(floor or {}, "floor_s")),
+        "stage2_samples_per_s_vs_smolvla": div(hier_train, smol_train),
+    }
+    ratios["statistics"] = {
+        "step_latency_vs_smolvla": "median per-step latency, HierVLA (skill_horizon=10, n_action_steps=1) / "
+                                   "SmolVLA (n_action_steps=1)",
+        "step_latency_vs_smolvla_mean": "same, mean per-step latency (amortised VLM cost)",
+        "step_latency_vs_floor": "HierVLA mean per-step latency / (low-level mean + VLM mean / skill_horizon)",
+        "step_latency_vs_floor_median": "HierVLA median per-step latency / the same floor",
+        "stage2_samples_per_s_vs_smolvla": "HierVLA stage-2 (skill cache) training samples/s / SmolVLA's, "
+                                           "batch 8, mean over timed optimizer steps",
+    }
+    ratios["targets"] = {k: f"{op} {v}" for k, (op, v) in RATIO_TARGETS.items()}
+    met = {}
+    for k, (op, v) in RATIO_TARGETS.items():
+        x = ratios.get(k)
+        met[k] = None if x is None else bool(x <= v if op == "<=" else x >= v)
+    ratios["targets_met"] = met
+    return ratios
+
+
+def run(args) -> dict:
+    from lerobot_hiervla.bench import baselines as B
+    from lerobot_hiervla.bench.timing import machine_info, max_rss_mb, set_threads
+
+    def log(msg: str):
+        print(msg, flush=True)
+
+    threads = set_threads(args.threads)
+    skip = {s.strip() for s in (args.skip or "").split(",") if s.strip()}
+    unknown = skip - set(ALL_POLICIES)
+    if unknown:
+        raise SystemExit(f"--skip: unknown {sorted(unknown)}; choose from {ALL_POLICIES}")
+    plan = make_plan(args.quick, args.tiny)
+    image_size = 64 if args.tiny else 256
+    features = B.lerobot_features(image_size=image_size, n_cams=2, state_dim=8, action_dim=7)
+    work = Path(args.workdir or tempfile.mkdtemp(prefix="hiervla-bench-"))
+    vlm = B.ensure_vlm_folder(work / ("tiny_vlm" if args.tiny else "smolvlm2_500m_config"), tiny=args.tiny)
+    res: dict = {
+        "machine": machine_info(),
+        "settings": {"quick": args.quick, "tiny": args.tiny, "dtype": args.dtype, **threads, "batch_size": 1,
+                     "cameras": f"2 x {image_size}x{image_size}", "state_dim": 8, "action_dim": 7,
+                     "vlm": "tiny SmolVLM (smoke test)" if args.tiny else
+                            "SmolVLM2-500M architecture, random init, first 16 LM layers",
+                     "plan": {k: {kk: (dict((str(a), b) for a, b in vv.items()) if isinstance(vv, dict) else vv)
+                                  for kk, vv in v.items()} for k, v in plan.items()},
+                     "started": time.strftime("%Y-%m-%d %H:%M:%S")},
+        "policies": {}, "skipped": {},
+    }
+    t_all = time.perf_counter()
+    # HierVLA first: its numbers are the point, so a later baseline failure can't lose them.
+    if "hiervla" not in skip:
+        log("== HierVLA")
+        try:
+            from lerobot_hiervla.bench.hiervla import bench_hiervla
+
+            res["policies"]["hiervla"] = bench_hiervla(vlm, features, plan["hiervla"], dtype=args.dtype,
+                                                       tiny=args.tiny, workdir=work, log=log)
+        except ImportError as e:
+            res["skipped"]["hiervla"] = f"HierVLA policy not importable: {e}"
+            log(f"  skipped: {e}")
+    if "smolvla" not in skip:
+        log("== SmolVLA")
+        res["policies"]["smolvla"] = B.bench_smolvla(vlm, features, plan["smolvla"], dtype=args.dtype,
+                                                     tiny=args.tiny, log=log)
+    if "diffusion_ddim10" not in skip:
+        log("== Diffusion Policy, DDIM 10 steps")
+        res["policies"]["diffusion_ddim10"] = B.bench_diffusion(features, plan["diffusion_ddim10"], "DDIM", 10,
+                                                                dtype=args.dtype, tiny=args.tiny, log=log)
+    if "diffusion_ddpm100" not in skip:
+        log("== Diffusion Policy, DDPM 100 steps")
+        res["policies"]["diffusion_ddpm100"] = B.bench_diffusion(features, plan["diffusion_ddpm100"], "DDPM",
+                                                                 None, dtype=args.dtype, tiny=args.tiny, log=log)
+    res["skipped"]["pi05"] = "skipped by --skip" if "pi05" in skip else B.PI05_SKIP_REASON
+    res["skipped"]["gpu"] = "no GPU in this environment: CUDA paths (torch.compile / CUDA graphs) not measured"
+    res["total_wall_s"] = round(time.perf_counter() - t_all, 1)
+    res["machine"]["load_avg_1m_end"] = round(os.getloadavg()[0], 2)
+    busy = max(res["machine"].get("load_avg_1m") or 0, res["machine"]["load_avg_1m_end"])
+    if busy > 0.75 * (os.cpu_count() or 1):
+        res["warnings"] = [f"machine busy: 1-min load average up to {busy} on {os.cpu_count()} cores; with "
+                           f"{args.threads} OpenMP threads per process, contended timings are inflated (small "
+                           "kernels worst), so re-run on a quiet machine before quoting numbers"]
+        log("WARNING: " + res["warnings"][0])
+    res["process_max_rss_mb"] = round(max_rss_mb(), 1)
+    res["ratios"] = compute_ratios(res)
+    return res
+
+
+def _finite_or_none(obj):
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, dict):
+        return {str(k): _finite_or_none(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite_or_none(v) for v in obj]
+    return obj
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="hiervla-bench", description=__doc__.split("\n\n")[0])
+    p.add_argument("--quick", action="store_true", help="few steps per setting (minutes on a 2-core CPU)")
+    p.add_argument("--json", metavar="PATH", help="write every number here (top-level 'ratios' included)")
+    p.add_argument("--plot", metavar="PATH", help="PNG of per-step latency vs skill_horizon")
+    p.add_argument("--doc", metavar="PATH", help="write the markdown report (e.g. docs/benchmarks.md)")
+    p.add_argument("--dtype", choices=("fp32", "bf16"), default="fp32",
+                   help="bf16: HierVLA's inference_dtype=bfloat16, CPU autocast for the baselines")
+    p.add_argument("--threads", type=int, default=2, help="torch intra-op threads (default 2)")
+    p.add_argument("--skip", default="", help=f"comma list among {','.join(ALL_POLICIES)}")
+    p.add_argument("--tiny", action="store_true", help="toy-size models (harness smoke test; numbers meaningless)")
+    p.add_argument("--workdir", help="where the VLM config folder and stage-1 checkpoint go (default: a temp dir)")
+    args = p.parse_args(argv)
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
+    res = _finite_or_none(run(args))
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(res, indent=2))
+        print(f"wrote {args.json}")
+    if args.plot:
+        from lerobot_hiervla.bench.report import plot_latency_vs_horizon
+
+        plot_latency_vs_horizon(res, args.plot)
+        print(f"wrote {args.plot}")
+    from lerobot_hiervla.bench.report import markdown_report
+
+    md = markdown_report(res, plot_path=args.plot, doc_path=args.doc)
+    if args.doc:
+        Path(args.doc).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.doc).write_text(md)
+        print(f"wrote {args.doc}")
+    print(json.dumps({k: v for k, v in res["ratios"].items() if k not in ("statistics",)}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,246 @@
+"""Time HierVLA through its real API: closed-loop `select_action`, its floor, and stage-2 `forward`.
+
+Shapes as in `baselines`: cameras (B,3,256,256) in [0,1], state (B,8), actions (B,10,7), B = 1 at inference
+and 8 in training. The VLM is the SmolVLM2-500M architecture (random init, first 16 LM layers), the same
+backbone and layer count SmolVLA uses.
+
+What is measured, all with the policy's own pre/post-processors (`make_hiervla_pre_post_processors`):
+  * closed loop, per skill_horizon H in `plan["horizons"]` (n_action_steps=1) plus H=10 with
+    n_action_steps=10, H=10 with `inference_dtype="bfloat16"` (fast path) and H=1 (the VLM-every-step
+    loop the coarse rate is compared with): warm-up = one horizon, timed = `horizons_timed` horizons;
+  * the floor: the policy's own low-level call (`_low_level_chunk`: waypoint decoder + wrist encoder +
+    Euler steps) and its own VLM query (`_query_skill`: VLM + skill encoder), each timed alone;
+  * stage 2 (`stage="control"`, high level frozen from a stage-1 checkpoint saved here) on a synthetic
+    LeRobot dataset written here: the first pass building the skill cache, a cache hit, training with the
+    cache, and (fast-path baseline) training with `use_skill_cache=False` (frozen VLM on every batch).
+"""
+
+from __future__ import annotations
+
+import gc
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import torch
+
+from lerobot_hiervla.bench.baselines import closed_loop, dummy_stats, make_observations, train_loop
+from lerobot_hiervla.bench.timing import PeakRSS, param_count, summarize, time_calls
+
+
+def hiervla_config(vlm_folder, features, skill_horizon: int = 10, n_action_steps: int = 1, stage: str = "skill",
+                   tiny: bool = False, **overrides):
+    """`HierVLAConfig` at benchmark size (tiny: the toy VLM, 4 LM layers, small low level)."""
+    from lerobot_hiervla.configuration_hiervla import HierVLAConfig
+
+    inputs, outputs = features
+    extra = dict(num_vlm_layers=4, skill_encoder_dim=32, skill_encoder_heads=2, skill_dim=16,
+                 low_level_dim=32, low_level_layers=1, low_level_heads=2, wrist_image_size=32,
+                 waypoint_hidden_dim=32, skill_cache_batch_size=4) if tiny else dict(num_vlm_layers=16)
+    extra.update(overrides)
+    return HierVLAConfig(vlm_model_name=str(vlm_folder), load_vlm_weights=False, skill_horizon=skill_horizon,
+                         n_action_steps=n_action_steps, chunk_size=10, stage=stage, device="cpu",
+                         input_features=dict(inputs), output_features=dict(outputs), **extra)
+
+
+def build_hiervla(cfg, dataset_stats=None, dataset_meta=None):
+    """`(policy, preprocessor, postprocessor, build_s)` for a `HierVLAConfig`."""
+    from lerobot_hiervla.modeling_hiervla import HierVLAPolicy
+    from lerobot_hiervla.processor_hiervla import make_hiervla_pre_post_processors
+
+    t0 = time.perf_counter()
+    policy = HierVLAPolicy(cfg, dataset_stats=dataset_stats, dataset_meta=dataset_meta)
+    policy.eval()
+    pre, post = make_hiervla_pre_post_processors(cfg, dataset_stats)
+    return policy, pre, post, time.perf_counter() - t0
+
+
+def _episode(policy, pre, post, obs, h: int, n_act: int, plan: dict) -> dict:
+    """Closed loop: warm-up one horizon, time `horizons_timed` horizons (>= 3 H), VLM calls counted."""
+    period = max(h, n_act)
+    n_steps = plan["horizons_timed"] * period
+    policy.reset_counters()
+    r = closed_loop(policy, pre, post, obs, n_steps=n_steps, n_warmup=period, dtype="fp32",
+                    counter=lambda: policy.vlm_calls, period=h, episode_len=plan["episode_len"])
+    r["vlm_calls_per_episode"] = r["backbone_calls_per_episode"]
+    # policy counters over the whole episode (warm-up + timed steps)
+    r["vlm_calls_episode"], r["low_level_calls_episode"] = policy.vlm_calls, policy.low_level_calls
+    r["skill_horizon"], r["n_action_steps"], r["inference_dtype"] = h, n_act, policy.config.inference_dtype
+    return r
+
+
+def measure_floor(policy, pre, obs, n_iters: int) -> dict:
+    """Low-level call and VLM query, each timed alone on a warmed-up policy (seconds, mean/median/p90)."""
+    batch = pre(obs[0])
+    with torch.inference_mode():
+        policy.reset()
+        policy.select_action(pre(obs[0]))  # sets z and the state history, as inside an episode
+        policy._low_level_chunk(batch, 1), policy._query_skill(batch)  # warm-up
+        ll, vlm = [], []
+        for _ in range(n_iters):  # interleaved, so both parts see the same machine load
+            ll += time_calls(lambda i: policy._low_level_chunk(batch, 1), 1, n_warmup=0)
+            vlm += time_calls(lambda i: policy._query_skill(batch), 1, n_warmup=0)
+        tok = time_calls(lambda i: pre(obs[i % len(obs)]), max(20, n_iters), n_warmup=2)
+    sl, sv, st = summarize(ll), summarize(vlm), summarize(tok)
+    return {"low_level": sl.to_dict(), "vlm": sv.to_dict(), "preprocessor": st.to_dict()}
+
+
+def _stage2_data(work: Path, n_frames: int, image_size: int, batch_size: int, chunk: int, n_batches: int):
+    """A synthetic LeRobot dataset (2 episodes) and `n_batches` training batches collated into memory."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_hiervla.synthetic import make_synthetic_libero_dataset
+
+    root = work / f"synthetic_{n_frames}_{image_size}"
+    repo = "local/hiervla_bench"
+    if not (root / "meta" / "info.json").exists():
+        make_synthetic_libero_dataset(root, repo_id=repo, episodes=2, frames=n_frames // 2, image_size=image_size)
+    ds = LeRobotDataset(repo, root=root, delta_timestamps={"action": [i / 20 for i in range(chunk)]})
+    loader = torch.utils.data.DataLoader(ds, batch_size=batch_size, shuffle=True, drop_last=True,
+                                         generator=torch.Generator().manual_seed(0))
+    batches = []
+    while len(batches) < n_batches:
+        for b in loader:
+            batches.append(b)
+            if len(batches) == n_batches:
+                break
+    return ds, batches
+
+
+def bench_stage2(vlm_folder, features, plan: dict, tiny: bool, work: Path, log: Callable) -> dict:
+    """Stage-1 checkpoint -> stage-2 policy with the skill cache -> training throughput with/without it."""
+    from lerobot_hiervla.skill_cache import SkillCache
+
+    img = features[0]["observation.images.image"].shape[-1]
+    ds, batches = _stage2_data(work, plan["cache_frames"], img, plan["train_batch"], 10, n_batches=2)
+    stats, meta = ds.meta.stats, ds.meta
+    ckpt = work / "stage1_checkpoint"
+    if not (ckpt / "model.safetensors").exists():
+        s1 = build_hiervla(hiervla_config(vlm_folder, features, 10, tiny=tiny), stats, meta)[0]
+        s1.save_pretrained(ckpt)
+        del s1
+        gc.collect()
+    cfg = hiervla_config(vlm_folder, features, 10, stage="control", tiny=tiny, skill_checkpoint=str(ckpt),
+                         use_skill_cache=True, skill_cache_dir=str(work / "skill_cache"))
+    for old in (work / "skill_cache").glob("*.safetensors"):
+        old.unlink()  # time a cold first pass every run
+    policy, pre, _post, build_s = build_hiervla(cfg, stats, meta)
+    out = {"build_s": round(build_s, 2), **param_count(policy), "dataset_frames": len(ds)}
+    # First training step builds the cache lazily (one VLM pass over every frame), later ones reuse it.
+    with PeakRSS() as mem:
+        t0 = time.perf_counter()
+        first = train_loop(policy, pre, batches[:1], n_iters=1, n_warmup=0)
+        first_s = time.perf_counter() - t0
+    cache = policy._skill_cache
+    out["cache_build"] = {"first_step_incl_cache_build_s": first_s, "frames": len(ds),
+                          "s_per_frame": first_s / len(ds), "path": str(cache.path) if cache else None,
+                          **mem.to_dict()}
+    t0 = time.perf_counter()
+    SkillCache.build_or_load(policy, meta, stats)  # same key -> read back from disk
+    out["cache_hit_s"] = time.perf_counter() - t0
+    del first
+    cached = train_loop(policy, pre, batches, plan["train_iters"], plan["train_warmup"])
+    log(f"  hiervla stage 2 (skill cache): {cached['samples_per_s']:.2f} samples/s; cache first pass "
+        f"{first_s:.1f}s for {len(ds)} frames, hit {out['cache_hit_s']*1e3:.0f} ms")
+    policy.config.use_skill_cache = False  # the fast path's baseline: frozen VLM on every batch
+    nocache = train_loop(policy, pre, batches, plan.get("nocache_iters", 1), plan.get("nocache_warmup", 0))
+    log(f"  hiervla stage 2 (no cache, VLM per batch): {nocache['samples_per_s']:.3f} samples/s")
+    del policy, pre
+    gc.collect()
+    return {**out, "stage2_cached": cached, "stage2_no_cache": nocache}
+
+
+def bench_hiervla(vlm_folder, features, plan: dict, dtype: str = "fp32", tiny: bool = False,
+                  workdir: Path | None = None, log: Callable[[str], None] = print) -> dict:
+    """All HierVLA numbers. `plan`: horizons, horizons_timed, n_action_steps, floor_iters, train_iters,
+    train_warmup, train_batch, cache_frames, episode_len. Returns the dict stored under policies.hiervla."""
+    work = Path(workdir or ".")
+    inf_dtype = "bfloat16" if dtype == "bf16" else "float32"
+    obs = make_observations(4, features[0], batch_size=1, seed=1)
+    stats = dummy_stats(*features)
+    res: dict = {"name": "HierVLA", "num_vlm_layers": 4 if tiny else 16, "inference": {}, "floor": {},
+                 "fast_paths": {}}
+    settings = [(h, 1, inf_dtype) for h in plan["horizons"]]
+    settings += [(10, n, inf_dtype) for n in plan["n_action_steps"] if n != 1]
+    if inf_dtype == "float32":
+        settings.append((10, 1, "bfloat16"))
+    settings.append((1, 1, inf_dtype))
+    floor = None
+    for h, n_act, idt in settings:
+        cfg = hiervla_config(vlm_folder, features, h, n_action_steps=n_act, tiny=tiny, inference_dtype=idt)
+        policy, pre, post, build_s = build_hiervla(cfg, stats)
+        res.setdefault("build", {"build_s": round(build_s, 2), **param_count(policy)})
+        p = dict(plan, horizons_timed=2 if h == 1 else plan["horizons_timed"])
+        r = _episode(policy, pre, post, obs, h, n_act, p)
+        key = f"H={h},n_action_steps={n_act}" + (",bf16" if idt != inf_dtype else "")
+        res["inference"][key] = r
+        log(f"  hiervla {key}: median {r['median_s']*1e3:.1f} ms  p90 {r['p90_s']*1e3:.1f}  mean "
+            f"{r['mean_s']*1e3:.1f} ms/step  VLM calls {r['backbone_calls_timed']}/{r['n_steps']} timed steps")
+        if h == 10 and n_act == 1 and idt == inf_dtype:
+            floor = measure_floor(policy, pre, obs, plan["floor_iters"])
+            res["floor_parts"] = floor
+            log(f"  hiervla floor parts: low level {floor['low_level']['mean']*1e3:.1f} ms, VLM query "
+                f"{floor['vlm']['mean']*1e3:.0f} ms, preprocessor {floor['preprocessor']['mean']*1e3:.2f} ms")
+        del policy, pre, post
+        gc.collect()
+    if floor is not None:
+        ll, vlm = floor["low_level"]["mean"], floor["vlm"]["mean"]
+        for h in sorted({1, *plan["horizons"]}):
+            res["floor"][f"H={h}"] = {"skill_horizon": h, "low_level_s": ll, "vlm_s": vlm, "floor_s": ll + vlm / h}
+    res["training"] = bench_stage2(vlm_folder, features, plan, tiny, work, log)
+    res["fast_paths"] = fast_path_summary(res)
+    res["fast_path_values"] = fast_path_values(res)
+    return res
+
+
+def fast_path_values(res: dict) -> dict:
+    """The measured quantity of each fast path (see `report.PREDICTED_RANGES`); absent when not measured."""
+    inf, fp, tr, out = res["inference"], res.get("floor_parts") or {}, res.get("training") or {}, {}
+    h10, h1 = inf.get("H=10,n_action_steps=1"), inf.get("H=1,n_action_steps=1")
+    bf, fl = inf.get("H=10,n_action_steps=1,bf16"), res.get("floor", {}).get("H=10")
+    if h10 and h1:
+        out["vlm_skip"] = h1["mean_s"] / h10["mean_s"]
+    if h10 and bf:
+        out["bf16"] = h10["mean_s"] / bf["mean_s"]
+    if fp:
+        out["no_retokenise"] = fp["preprocessor"]["mean"] / fp["low_level"]["mean"]
+    if h10 and fl:
+        out["floor_overhead"] = h10["mean_s"] / fl["floor_s"]
+    if tr.get("stage2_cached") and tr.get("stage2_no_cache"):
+        out["skill_cache_stage2"] = tr["stage2_cached"]["samples_per_s"] / tr["stage2_no_cache"]["samples_per_s"]
+    return out
+
+
+def fast_path_summary(res: dict) -> dict:
+    """Measured side of each fast path, as sentences for the report (numbers only from this run)."""
+    inf, fp, out = res["inference"], res.get("floor_parts") or {}, {}
+    h10, h1 = inf.get("H=10,n_action_steps=1"), inf.get("H=1,n_action_steps=1")
+    if h10 and h1:
+        out["vlm_skip"] = (f"H=10 mean {h10['mean_s']*1e3:.0f} ms/step (median {h10['median_s']*1e3:.1f} ms) vs "
+                           f"H=1 (VLM every step) mean {h1['mean_s']*1e3:.0f} ms: {h1['mean_s']/h10['mean_s']:.1f}x")
+    bf = inf.get("H=10,n_action_steps=1,bf16")
+    if h10 and bf:
+        out["bf16"] = (f"H=10 mean {h10['mean_s']*1e3:.0f} -> {bf['mean_s']*1e3:.0f} ms/step "
+                       f"({h10['mean_s']/bf['mean_s']:.2f}x); median {h10['median_s']*1e3:.1f} -> "
+                       f"{bf['median_s']*1e3:.1f} ms (low level stays fp32)")
+    if fp:
+        out["no_retokenise"] = (f"the whole preprocessor (tokeniser included) costs {fp['preprocessor']['mean']*1e3:.2f}"
+                                f" ms/step = {fp['preprocessor']['mean']/fp['low_level']['mean']*100:.1f} % of a "
+                                f"{fp['low_level']['mean']*1e3:.1f} ms low-level call; it runs every step")
+    fl = res.get("floor", {}).get("H=10")
+    if h10 and fl:
+        out["floor_overhead"] = (f"H=10 mean {h10['mean_s']*1e3:.0f} ms vs floor {fl['floor_s']*1e3:.0f} ms "
+                                 f"(low level {fl['low_level_s']*1e3:.1f} + VLM {fl['vlm_s']*1e3:.0f}/10): "
+                                 f"{h10['mean_s']/fl['floor_s']:.3f}x")
+    tr = res.get("training") or {}
+    c, n = tr.get("stage2_cached"), tr.get("stage2_no_cache")
+    if c and n:
+        cb = tr.get("cache_build", {})
+        out["skill_cache_stage2"] = (f"{c['samples_per_s']:.2f} samples/s with the cache vs {n['samples_per_s']:.3f} "
+                                     f"without ({c['samples_per_s']/n['samples_per_s']:.0f}x); one-off first pass "
+                                     f"{cb.get('s_per_frame', float('nan')):.2f} s/frame, cache hit "
+                                     f"{tr.get('cache_hit_s', float('nan'))*1e3:.0f} ms")
+    out["inference_mode"] = "select_action is decorated with torch.inference_mode (and the harness runs under it); " \
+                            "no no_grad A/B was timed"
+    out["compile_low_level"] = "not measured: no GPU in this environment"
+    return out
