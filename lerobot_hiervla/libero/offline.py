@@ -19,6 +19,7 @@ import sys
 from pathlib import Path
 
 CONFIG_KEYS = ("benchmark_root", "bddl_files", "init_states", "datasets", "assets")
+MANAGED_KEY = "written_by_lerobot_hiervla"
 
 
 def libero_config_dir() -> Path:
@@ -102,15 +103,22 @@ def read_config(path: Path) -> dict[str, str]:
 def ensure_libero_config(verbose: bool = False) -> Path:
     """Write `$LIBERO_CONFIG_PATH/config.yaml` when it is missing; never overwrite a user's own file.
 
-    Returns the config path. Raises RuntimeError when an existing config lacks a key or points at a
+    A config this module wrote earlier for another environment is rewritten. Returns the config path.
+    Raises RuntimeError when an existing config lacks a key or points at a
     missing asset folder, since LIBERO would then fail later with a far less clear message.
     """
     import yaml
 
     ensure_assets_link()
     path = libero_config_dir() / "config.yaml"
-    if not path.exists():
-        cfg = expected_config()
+    stale = False
+    if path.exists():
+        # A config we wrote for another environment (another venv, a moved checkout) is refreshed; a
+        # config without our marker is the user's and is left alone.
+        current = read_config(path)
+        stale = bool(current.get(MANAGED_KEY)) and {k: current.get(k) for k in CONFIG_KEYS} != expected_config()
+    if not path.exists() or stale:
+        cfg = {**expected_config(), MANAGED_KEY: True}
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(".yaml.tmp")
         with open(tmp, "w") as f:
