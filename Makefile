@@ -42,7 +42,7 @@ test-fast: $(STAMP)
 	$(PY) -m pytest -q tests -m "not slow and not sim"
 
 bench: $(STAMP)
-	$(VENV)/bin/hiervla-bench --quick --json outputs/bench.json
+	$(VENV)/bin/hiervla-bench --quick --json outputs/bench.json --plot docs/latency_vs_horizon.png --doc docs/benchmarks.md
 
 clean:
 	rm -rf .demo outputs .pytest_cache

@@ -99,11 +99,13 @@ def main(argv: list[str] | None = None) -> int:
     print(f"[1/5] tiny VLM: {vlm}")
 
     data = out / "data"
-    from lerobot_hiervla.libero.demos_cli import generate_demos
-
-    summary = generate_demos(suite="libero_spatial", task_ids=[0], episodes_per_task=args.episodes,
-                             out=str(data), repo_id=DEMO_REPO_ID, seed=0)
-    print(f"[2/5] LIBERO expert dataset: {data} ({summary})")
+    run([bin_path("hiervla-demos"), "--suite", "libero_spatial", "--task-ids", "0", "--episodes-per-task",
+         str(args.episodes), "--out", str(data), "--repo-id", DEMO_REPO_ID, "--seed", "0", "--no-progress"],
+        logs / "demos.log", env)
+    episodes = json.loads((data / "meta" / "hiervla_demos.json").read_text())["episodes"]
+    lengths = [e["length"] for e in episodes]
+    print(f"[2/5] LIBERO expert dataset (scripted expert, real simulator): {data}\n"
+          f"      {len(episodes)} episodes of libero_spatial task 0, lengths {lengths}, 256x256 video, 8-d state")
 
     s1 = train("skill", out / "stage1", vlm, data, args.skill_steps, [], env, logs)
     print(f"[3/5] stage 1 (skill): {s1}\n      last log: {last_train_line(logs / 'train_skill.log')}")

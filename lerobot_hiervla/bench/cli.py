@@ -123,6 +123,13 @@ def run(args) -> dict:
         "policies": {}, "skipped": {},
     }
     t_all = time.perf_counter()
+
+    def save_partial():  # a long run killed half-way still leaves every finished section on disk
+        if args.json:
+            res["ratios"] = compute_ratios(res)
+            Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+            Path(args.json).write_text(json.dumps(_finite_or_none({**res, "partial": True}), indent=2))
+
     # HierVLA first: its numbers are the point, so a later baseline failure can't lose them.
     if "hiervla" not in skip:
         log("== HierVLA")
@@ -134,14 +141,17 @@ def run(args) -> dict:
         except ImportError as e:
             res["skipped"]["hiervla"] = f"HierVLA policy not importable: {e}"
             log(f"  skipped: {e}")
+        save_partial()
     if "smolvla" not in skip:
         log("== SmolVLA")
         res["policies"]["smolvla"] = B.bench_smolvla(vlm, features, plan["smolvla"], dtype=args.dtype,
                                                      tiny=args.tiny, log=log)
+        save_partial()
     if "diffusion_ddim10" not in skip:
         log("== Diffusion Policy, DDIM 10 steps")
         res["policies"]["diffusion_ddim10"] = B.bench_diffusion(features, plan["diffusion_ddim10"], "DDIM", 10,
                                                                 dtype=args.dtype, tiny=args.tiny, log=log)
+        save_partial()
     if "diffusion_ddpm100" not in skip:
         log("== Diffusion Policy, DDPM 100 steps")
         res["policies"]["diffusion_ddpm100"] = B.bench_diffusion(features, plan["diffusion_ddpm100"], "DDPM",
@@ -183,10 +193,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--skip", default="", help=f"comma list among {','.join(ALL_POLICIES)}")
     p.add_argument("--tiny", action="store_true", help="toy-size models (harness smoke test; numbers meaningless)")
     p.add_argument("--workdir", help="where the VLM config folder and stage-1 checkpoint go (default: a temp dir)")
+    p.add_argument("--from-json", metavar="PATH", help="measure nothing: rebuild --doc/--plot from a saved --json")
     args = p.parse_args(argv)
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
-    res = _finite_or_none(run(args))
+    if args.from_json:
+        res = json.loads(Path(args.from_json).read_text())
+        res["ratios"] = compute_ratios(res)
+    else:
+        res = _finite_or_none(run(args))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(res, indent=2))
