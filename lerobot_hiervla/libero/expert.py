@@ -128,12 +128,19 @@ class ScriptedExpert:
         self.jitter_xy = lambda s=0.004: r.uniform(-s, s, size=2)
         self.R0 = self._eef_mat().copy()  # keep the start (top-down) orientation, turning only about z
         self.yaw = 0.0
+        self.R_tilt: np.ndarray | None = None  # full EEF orientation goal (drawer handles); None: top-down + yaw
         self.phases: list[Phase] = []
         self.unsupported: list[list[str]] = []
         self.goal = [list(map(str, g)) for g in env.parsed_problem["goal_state"]]
         # Open before placing into a drawer; close and switch on only once the objects are in place.
         order = {"open": 0, "on": 1, "in": 1, "close": 2, "turnon": 3, "turnoff": 3}
-        for pred in sorted(self.goal, key=lambda g: order.get(g[0].lower(), 1)):
+        plan = list(self.goal)
+        for g in self.goal:  # "put X in the drawer" with the drawer shut: open it first
+            if g[0].lower() == "in" and len(g) == 3 and ["open", g[2]] not in [[h[0].lower(), *h[1:]] for h in plan]:
+                found = self._drawer_joint(g[2])
+                if found is not None and self.sim.data.qpos[self.sim.model.jnt_qposadr[found[0]]] > -0.14:
+                    plan.append(["open", g[2]])
+        for pred in sorted(plan, key=lambda g: order.get(g[0].lower(), 1)):
             if not self._plan_predicate(pred):
                 self.unsupported.append(pred)
         self.i = 0
@@ -197,6 +204,18 @@ class ScriptedExpert:
         jid = m.joint_name2id(joints[0])
         return jid, int(m.jnt_bodyid[jid])
 
+    def _drawer_joint(self, name: str):
+        """(slide joint id, drawer body id) when `name` is a region of a slide drawer, else None."""
+        if name not in getattr(self.env, "object_sites_dict", {}):
+            return None
+        try:
+            found = self._joint_of(name)
+        except Exception:
+            return None
+        if found is None or self.sim.model.jnt_type[found[0]] != 2:
+            return None
+        return found
+
     def _body_geoms(self, bid: int) -> list[int]:
         m = self.sim.model
         return [g for g in range(m.ngeom) if m.geom_bodyid[g] == bid and (m.geom_contype[g] or m.geom_conaffinity[g])]
@@ -236,16 +255,42 @@ class ScriptedExpert:
         def at(offset_along_pull: float, dz: float = 0.0):
             return lambda: st["h0"] + pull_dir() * offset_along_pull + np.array([0.0, 0.0, dz])
 
+        def horizontal():
+            # Hand level, pointing into the cabinet (-pull), fingers closing vertically: they pass above
+            # and below the handle bar, whose 1.6 cm gap to the drawer front admits no top-down finger.
+            R0 = self.R0
+            a0 = R0[:, int(np.argmin(R0[2]))]  # the approach axis (points down at the start)
+            f0 = self._finger_axis()
+            f0 = f0 - (f0 @ a0) * a0
+            f0 /= np.linalg.norm(f0)
+            best = None
+            for fz in (1.0, -1.0):
+                A = np.stack([-pull_dir(), np.array([0.0, 0.0, fz]), np.cross(-pull_dir(), [0.0, 0.0, fz])], 1)
+                B = np.stack([a0, f0, np.cross(a0, f0)], 1)
+                R = A @ B.T @ R0
+                ang = float(np.linalg.norm(rot_error(R, R0)))
+                if best is None or ang < best[0]:
+                    best = (ang, R)
+            st["h0"], st["q0"] = handle(), float(d.qpos[qadr])
+            self.R_tilt = best[1]
+
+        def upright():
+            self.R_tilt = None
+            self.yaw = 0.0
+
         if opening:
             stroke = 0.17  # the joint range is [-0.16, 0.01]; 'open' means qpos < -0.14
             self.phases += [
-                Phase("approach", at(0.0, 0.10), OPEN, sp * 1.2, on_start=init),
-                Phase("pre-grasp", at(0.0, 0.03), OPEN, sp * 0.6),
-                Phase("descend", at(0.0, -0.003), OPEN, sp * 0.4, tol=0.006),
-                Phase("grasp", None, CLOSE, steps=10),
-                Phase("pull", at(stroke), CLOSE, sp * 0.35, tol=0.01, timeout=30),
-                Phase("release", None, OPEN, steps=6),
-                Phase("retreat", lambda: st["h0"] + pull_dir() * (stroke + 0.03) + np.array([0, 0, 0.10]), OPEN, sp),
+                Phase("approach", at(0.14, 0.06), OPEN, sp * 1.2, on_start=horizontal, timeout=30),
+                Phase("align", at(0.10, 0.0), OPEN, sp * 0.6, tol=0.006),
+                Phase("insert", at(0.03, 0.0), OPEN, sp * 0.6, tol=0.006, timeout=15),
+                Phase("engage", at(-0.004, 0.0), OPEN, sp * 0.3, tol=0.005, timeout=15),
+                Phase("grasp", None, CLOSE, steps=9),
+                Phase("pull", at(stroke), CLOSE, sp * 0.6, tol=0.01, timeout=25),
+                Phase("release", None, OPEN, steps=5),
+                Phase("back-off", at(stroke + 0.05), OPEN, sp),
+                Phase("upright", lambda: st["h0"] + pull_dir() * (stroke + 0.06) + np.array([0, 0, 0.08]), OPEN, sp,
+                      on_start=upright, timeout=20),
             ]
         else:
             # Push the handle home with closed fingers: at qpos = 0 it sits at h0 + pull * q0 (q0 < 0),
@@ -334,17 +379,58 @@ class ScriptedExpert:
             yaw = np.pi / 2
         return off, yaw
 
+    def _container_top(self, obj: str) -> float | None:
+        """Top z (m) of another body around `obj` (its box holds obj's xy) whose walls rise 3 cm above
+        obj's bottom, i.e. a drawer or basket the object sits in; None when it stands free."""
+        own = self._pos(obj)
+        lo_o, _ = self._aabb(obj)
+        top = None
+        for name, bid in self.env.obj_body_id.items():
+            if name == obj:
+                continue
+            lo, hi = body_aabb(self.sim, int(bid))
+            if np.all(lo[:2] <= own[:2]) and np.all(own[:2] <= hi[:2]) and hi[2] > lo_o[2] + 0.03 \
+                    and (hi - lo)[:2].max() <= 0.6:
+                top = hi[2] if top is None else max(top, hi[2])
+        return top
+
     def _clearance(self, xy: np.ndarray, exclude: str, z_top: float) -> float:
         """Horizontal distance (m) from xy (2,) to the nearest other object reaching above z_top - 4 cm."""
         best = 1.0
+        own_xy = self._pos(exclude)[:2]
         for name, bid in self.env.obj_body_id.items():
             if name == exclude:
                 continue
             lo, hi = body_aabb(self.sim, int(bid))
             if hi[2] < z_top - 0.04 or (hi - lo)[:2].max() > 0.6:  # flat, or a whole counter/table
                 continue
+            if np.all(lo[:2] <= own_xy) and np.all(own_xy <= hi[:2]):
+                # The object sits inside this body's box (a drawer, a basket): its box says nothing,
+                # so measure to each of its walls (collision geoms as oriented boxes) instead.
+                best = min(best, self._geom_clearance(int(bid), xy, z_top))
+                continue
             gap = np.maximum(np.maximum(lo[:2] - xy, xy - hi[:2]), 0.0)
             best = min(best, float(np.linalg.norm(gap)))
+        return best
+
+    def _geom_clearance(self, bid: int, xy: np.ndarray, z_top: float) -> float:
+        """Horizontal distance (m) from xy (2,) to the nearest collision geom of body `bid`'s subtree
+        that reaches above z_top - 4 cm, each geom taken as its oriented bounding box."""
+        m, d = self.sim.model, self.sim.data
+        best = 1.0
+        for g in range(m.ngeom):
+            b = m.geom_bodyid[g]
+            while b != bid and b != 0:
+                b = m.body_parentid[b]
+            if b != bid or (m.geom_contype[g] == 0 and m.geom_conaffinity[g] == 0):
+                continue
+            c, h = m.geom_aabb[g][:3], m.geom_aabb[g][3:]
+            R = d.geom_xmat[g].reshape(3, 3)
+            centre = d.geom_xpos[g] + R @ c
+            if centre[2] + (np.abs(R) @ h)[2] < z_top - 0.04 or (np.abs(R) @ h)[:2].max() > 0.3:
+                continue  # low (a floor, a base) or a whole table-sized slab
+            q = R.T @ np.array([xy[0] - centre[0], xy[1] - centre[1], 0.0])
+            best = min(best, float(np.linalg.norm(np.maximum(np.abs(q) - h, 0.0))))
         return best
 
     def _plan_pick_place(self, obj: str, dst: str, inside: bool) -> None:
@@ -366,6 +452,11 @@ class ScriptedExpert:
             self.yaw = yaw
             lo, hi = self._aabb(obj)
             st["obj_bottom"] = self._pos(obj)[2] - lo[2]  # origin height above the object's lowest point
+            # Inside a container (an open drawer): lift the bottom 6 cm over its walls, then carry the
+            # object out level before descending, so it does not clip the walls or the handle.
+            walls = self._container_top(obj)
+            st["lift"] = self.lift if walls is None else max(self.lift, walls - lo[2] + 0.06)
+            st["boxed"] = walls is not None
 
         def dst_top():
             if dst in self.env.obj_body_id:
@@ -373,7 +464,11 @@ class ScriptedExpert:
                 p = self._pos(dst)
                 p[2] = hi[2] if not inside else lo[2] + 0.5 * (hi[2] - lo[2])
                 return p
-            return self._pos(dst)
+            p = self._pos(dst)
+            drawer = self._drawer_joint(dst) if inside else None
+            if drawer is not None:  # a drawer's region site sits at its rim: aim at its floor instead
+                p[2] = body_aabb(self.sim, drawer[1])[0][2] + 0.01
+            return p
 
         def held_offset():
             # EEF minus object origin, measured once the object is lifted: keeps the placement exact.
@@ -385,17 +480,27 @@ class ScriptedExpert:
             q[2] = t[2] + st["obj_bottom"] + st["held"][2] + h
             return q
 
-        z_safe = lambda: max(self._eef_pos()[2], grasp_point()[2] + self.lift + 0.05)
+        def carry_target():
+            q = place_target(0.08)
+            q[2] = max(q[2], st["gp"][2] + st["lift"])
+            return q
 
+        def carry_phases():  # only for an object taken out of a container
+            if not st.get("boxed"):
+                return
+            k = self.phases.index(transport)
+            self.phases.insert(k, Phase("carry", carry_target, CLOSE, sp * 0.8, tol=0.02))
+
+        transport = Phase("transport", lambda: place_target(0.08), CLOSE, sp, tol=0.012)
         self.phases += [
             Phase("approach", lambda: above(grasp_point(), self.approach_h) + np.r_[self.approach_xy, 0.0], OPEN,
                   sp * 1.2, on_start=init),
             Phase("pre-grasp", lambda: above(grasp_point(), 0.04), OPEN, sp * 0.6),
             Phase("descend", grasp_point, OPEN, sp * 0.4, tol=0.006),
             Phase("grasp", None, CLOSE, steps=12, on_start=lambda: st.__setitem__("gp", grasp_point())),
-            Phase("lift", lambda: above(st["gp"], self.lift), CLOSE, sp * 0.7),
-            Phase("settle", None, CLOSE, steps=2, on_start=held_offset),
-            Phase("transport", lambda: place_target(0.08), CLOSE, sp, tol=0.012),
+            Phase("lift", lambda: above(st["gp"], st["lift"]), CLOSE, sp * 0.7),
+            Phase("settle", None, CLOSE, steps=2, on_start=lambda: (held_offset(), carry_phases())),
+            transport,
             Phase("place", lambda: place_target(0.015 if not inside else 0.03), CLOSE, sp * 0.4, tol=0.008),
             Phase("release", None, OPEN, steps=8, on_start=lambda: st.__setitem__("rel", self._eef_pos())),
             Phase("retreat", lambda: above(st["rel"], 0.08), OPEN, sp * 0.8),
@@ -443,7 +548,7 @@ class ScriptedExpert:
     def _command(self, setpoint: np.ndarray, eef: np.ndarray, grip: float) -> np.ndarray:
         a = np.zeros(7)
         a[:3] = np.clip((setpoint - eef) / POS_SCALE * 1.5, -1.0, 1.0)
-        R_goal = rotz(self.yaw) @ self.R0
+        R_goal = self.R_tilt if self.R_tilt is not None else rotz(self.yaw) @ self.R0
         a[3:6] = np.clip(rot_error(R_goal, self._eef_mat()) / ROT_SCALE * 1.0, -0.5, 0.5)
         a[6] = grip
         return a.astype(np.float32)
