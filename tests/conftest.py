@@ -51,3 +51,4 @@ def stage1_checkpoint(tiny_vlm, tiny_dataset, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("stage1") / "pretrained_model"
     policy.save_pretrained(out)
     return out
+

@@ -160,15 +160,25 @@ def run(args) -> dict:
     res["skipped"]["gpu"] = "no GPU in this environment: CUDA paths (torch.compile / CUDA graphs) not measured"
     res["total_wall_s"] = round(time.perf_counter() - t_all, 1)
     res["machine"]["load_avg_1m_end"] = round(os.getloadavg()[0], 2)
-    busy = max(res["machine"].get("load_avg_1m") or 0, res["machine"]["load_avg_1m_end"])
-    if busy > 0.75 * (os.cpu_count() or 1):
-        res["warnings"] = [f"machine busy: 1-min load average up to {busy} on {os.cpu_count()} cores; with "
-                           f"{args.threads} OpenMP threads per process, contended timings are inflated (small "
-                           "kernels worst), so re-run on a quiet machine before quoting numbers"]
-        log("WARNING: " + res["warnings"][0])
+    warn = busy_warning(res["machine"].get("load_avg_1m") or 0, res["machine"]["load_avg_1m_end"], args.threads)
+    if warn:
+        res["warnings"] = [warn]
+        log("WARNING: " + warn)
     res["process_max_rss_mb"] = round(max_rss_mb(), 1)
     res["ratios"] = compute_ratios(res)
     return res
+
+
+def busy_warning(load_start: float, load_end: float, threads: int) -> str | None:
+    """Other work on the cores? The start load is others' alone; the end load includes this run's own
+    `threads` busy threads, so only what exceeds them counts."""
+    cores = os.cpu_count() or 1
+    others = max(load_start, load_end - threads)
+    if others > 0.5 * cores:
+        return (f"machine busy: others' 1-min load up to {others:.2f} on {cores} cores (start {load_start}, end "
+                f"{load_end} incl. this run's {threads} threads); contended timings are inflated (small kernels "
+                "worst), so re-run on a quiet machine before quoting numbers")
+    return None
 
 
 def _finite_or_none(obj):
@@ -200,6 +210,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.from_json:
         res = json.loads(Path(args.from_json).read_text())
         res["ratios"] = compute_ratios(res)
+        m = res.get("machine", {})
+        warn = busy_warning(m.get("load_avg_1m") or 0, m.get("load_avg_1m_end") or 0,
+                            res.get("settings", {}).get("torch_num_threads", args.threads))
+        res["warnings"] = [warn] if warn else []
     else:
         res = _finite_or_none(run(args))
     if args.json:

@@ -14,6 +14,7 @@ Python API: `generate_demos(suite, task_ids, episodes_per_task, out, ...) -> dic
 from __future__ import annotations
 
 import argparse
+import atexit
 import os
 import signal
 import sys
@@ -41,15 +42,22 @@ def episode_seed(seed: int, suite: str, task_id: int, init_state_index: int, att
 _ENV_CACHE: dict = {}
 
 
+def close_cached_envs() -> None:
+    for env in _ENV_CACHE.values():
+        env.close()
+    _ENV_CACHE.clear()
+
+
 def _task_env(suite: str, task_id: int):
     from lerobot_hiervla.libero.recorder import TaskEnv
 
     key = (suite, task_id)
     if key not in _ENV_CACHE:
-        for old in _ENV_CACHE.values():  # one simulator per process: memory, and EGL contexts
-            old.close()
-        _ENV_CACHE.clear()
+        close_cached_envs()  # one simulator per process: memory, and EGL contexts
         _ENV_CACHE[key] = TaskEnv(suite, task_id, cameras=True)
+        # Registered after the renderer exists, so it runs before EGL's own exit hooks (atexit is LIFO):
+        # a renderer freed after EGL is gone prints EGLError tracebacks at interpreter exit.
+        atexit.register(close_cached_envs)
     return _ENV_CACHE[key]
 
 
