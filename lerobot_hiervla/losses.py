@@ -75,8 +75,8 @@ def waypoint_losses(pred: Tensor, target: Tensor, pose_dims: int, valid: Tensor 
 
     Args:
         pred, target: (B, Q, S) waypoints for Q query times.
-        valid: optional (B, Q) mask; padded queries (past an episode's end are clamped, not padded, so
-            this is for callers that pad) do not count.
+        valid: optional (B, Q) mask of queries that count (HierVLA clamps targets to the episode
+            instead, so it passes None).
     Returns:
         (pose_loss, gripper_loss) scalars.
     """

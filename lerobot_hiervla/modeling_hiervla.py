@@ -15,7 +15,6 @@ Training targets (future states, EEF history) come from `StateTable`, gathered b
 
 from __future__ import annotations
 
-import logging
 import time
 from collections import deque
 from contextlib import nullcontext
@@ -106,12 +105,6 @@ class HierVLAPolicy(PreTrainedPolicy):
     def get_optim_params(self):
         # Frozen parts (VLM towers; the whole high level in stage 2) never reach the optimizer.
         return [p for p in self.parameters() if p.requires_grad]
-
-    def train(self, mode: bool = True):
-        super().train(mode)
-        if getattr(self.high_level, "frozen_all", False):
-            self.high_level.eval()
-        return self
 
     def reset(self):
         """Start a new episode: forget the skill, its step counter, the action queue and state history."""
@@ -325,5 +318,3 @@ class HierVLAPolicy(PreTrainedPolicy):
                             low_level=self.low_level_calls > low_before)
         return action
 
-
-logging.getLogger(__name__).debug("HierVLA policy module loaded")
