@@ -275,18 +275,20 @@ class HierVLAPolicy(PreTrainedPolicy):
         cond = self.low_level.condition(batch[self.config.wrist_camera_key], state, k_t, waypoints)
         chunk = self.low_level.sample(cond, denoiser=self._denoiser())
         self.low_level_calls += 1
-        self.last_waypoints = waypoints
         return chunk
 
-    def _observe(self, batch) -> int:
-        """Record the state, query the VLM at a horizon start; returns k (step within the horizon)."""
-        state = batch[OBS_STATE]
+    def _record_state(self, state: Tensor) -> None:
+        """Append the current state to the EEF history; at an episode start the past is the present."""
         if self._history and self._history[-1].shape[0] != state.shape[0]:
             raise ValueError("batch size changed within an episode; call policy.reset() between episodes.")
-        if not self._history:  # episode start: the past is the present
+        if not self._history:
             self._history.extend([state] * self.config.eef_history_length)
         else:
             self._history.append(state)
+
+    def _observe(self, batch) -> int:
+        """Record the state, query the VLM at a horizon start; returns k (step within the horizon)."""
+        self._record_state(batch[OBS_STATE])
         k = self._step % self.config.skill_horizon
         if k == 0:
             self._z = self._query_skill(batch)
@@ -300,7 +302,7 @@ class HierVLAPolicy(PreTrainedPolicy):
         if self._z is None:
             self._z = self._query_skill(batch)
         if not self._history:
-            self._history.extend([batch[OBS_STATE]] * self.config.eef_history_length)
+            self._record_state(batch[OBS_STATE])
         return self._low_level_chunk(batch, self._step % self.config.skill_horizon)
 
     @torch.inference_mode()
