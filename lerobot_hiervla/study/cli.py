@@ -1,0 +1,152 @@
+"""`hiervla-study`: on the same data and compute, does HierVLA reach high LIBERO success, and beat LeRobot's
+own policies (SmolVLA, ACT, Diffusion Policy)?
+
+    hiervla-study [--suite libero_object] [--task-ids 0 1 2 3 4] [--policies hiervla smolvla act diffusion]
+                  [--train-minutes 40] [--eval-episodes 10] [--image-size 128] [--demos-per-task 40]
+                  [--workdir DIR] [--steps demos train eval report] [--quick]
+
+Steps (default all, in order): `demos` (scripted-expert demonstrations from init states >= 10), `train`
+(each policy from random initialisation for the same wall-clock budget), `eval` (`lerobot-eval` on init
+states 0..E-1, task by task), `report` (results.json, tables, plots). Every step skips what is done: rerun
+the same command after an interruption and the study continues where it stopped.
+
+Python API: `run_study(settings: Settings, workdir, steps=STEPS, results_dir=None) -> dict`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from lerobot_hiervla.study.protocol import (
+    FROZEN_FOR_DATA, FROZEN_FOR_EVAL, FROZEN_FOR_MODELS, KNOWN_POLICIES, STEPS, Layout, Settings, quick_settings,
+)
+
+
+class SettingsConflict(ValueError):
+    pass
+
+
+def check_and_store_settings(s: Settings, layout: Layout) -> None:
+    """Refuse settings that contradict data, models or evaluations already in the workdir; then store them."""
+    if layout.settings.exists():
+        old = json.loads(layout.settings.read_text())
+        made = [(FROZEN_FOR_DATA, (layout.data / "meta").exists(), "recorded demonstrations"),
+                (FROZEN_FOR_MODELS, layout.runs.exists(), "trained models"),
+                (FROZEN_FOR_EVAL, layout.evals.exists(), "evaluations")]
+        for keys, exists, what in made:
+            for k in keys:
+                if exists and k in old and old[k] != getattr(s, k):
+                    raise SettingsConflict(
+                        f"--{k.replace('_', '-')}={getattr(s, k)} conflicts with {old[k]} used for the {what} in "
+                        f"{layout.root}; use another --workdir or the same setting")
+    layout.root.mkdir(parents=True, exist_ok=True)
+    tmp = layout.settings.with_suffix(".tmp")
+    tmp.write_text(json.dumps(s.to_json(), indent=1))
+    tmp.replace(layout.settings)
+
+
+def run_study(settings: Settings, workdir, steps=STEPS, results_dir=None, say=print) -> dict:
+    from lerobot_hiervla.libero.offline import ensure_libero_config
+    from lerobot_hiervla.study.data import make_demos, make_vlm
+    from lerobot_hiervla.study.evaluate import Evaluator
+    from lerobot_hiervla.study.ledger import Ledger
+    from lerobot_hiervla.study.report import write_report
+    from lerobot_hiervla.study.train import Trainer
+
+    unknown = [p for p in settings.policies if p not in KNOWN_POLICIES]
+    if unknown:
+        raise ValueError(f"unknown policies {unknown}; known: {', '.join(KNOWN_POLICIES)}")
+    if settings.eval_episodes > settings.init_state_offset:
+        raise ValueError(f"--eval-episodes={settings.eval_episodes} would evaluate on init states the demos use "
+                         f"(recording starts at init state {settings.init_state_offset})")
+    layout = Layout(workdir)
+    check_and_store_settings(settings, layout)
+    layout.logs.mkdir(parents=True, exist_ok=True)
+    ledger = Ledger(layout.ledger)
+    ensure_libero_config()
+    out: dict = {"workdir": str(layout.root)}
+    t0 = time.time()
+    for step in STEPS:
+        if step not in steps:
+            continue
+        say(f"== {step}")
+        if step == "demos":
+            out["demos"] = make_demos(settings, layout, ledger, say)
+        elif step == "train":
+            make_vlm(settings, layout, say)
+            trainer = Trainer(settings, layout, ledger, say)
+            out["train"] = {p: trainer.train_policy(p) for p in settings.policies}
+        elif step == "eval":
+            out["eval_skipped"] = Evaluator(settings, layout, ledger, say).run_all()
+        elif step == "report":
+            out["report"] = write_report(settings, layout, ledger, Path(results_dir or "docs/study"))
+    say(f"study steps {', '.join(s for s in STEPS if s in steps)} finished in {time.time() - t0:.0f}s")
+    return out
+
+
+def parser() -> argparse.ArgumentParser:
+    d = Settings()
+    p = argparse.ArgumentParser(prog="hiervla-study", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--suite", default=d.suite)
+    p.add_argument("--task-ids", type=int, nargs="+", default=d.task_ids)
+    p.add_argument("--policies", nargs="+", default=d.policies, help=f"any of {', '.join(KNOWN_POLICIES)}")
+    p.add_argument("--train-minutes", type=float, default=d.train_minutes,
+                   help="wall-clock training budget per policy (HierVLA: both stages, 1/3 + 2/3)")
+    p.add_argument("--eval-episodes", type=int, default=d.eval_episodes, help="init states 0..E-1 per task")
+    p.add_argument("--image-size", type=int, default=d.image_size, help="recording and evaluation image size")
+    p.add_argument("--demos-per-task", type=int, default=d.demos_per_task)
+    p.add_argument("--val-episodes", type=int, default=d.val_episodes,
+                   help="recorded episodes per task held out of training (a validation split; default 0)")
+    p.add_argument("--batch-size", type=int, default=d.batch_size)
+    p.add_argument("--workdir", default="outputs/hiervla_study")
+    p.add_argument("--results-dir", default="docs/study", help="where results.json, README.md and plots go")
+    p.add_argument("--steps", nargs="+", default=list(STEPS), choices=STEPS)
+    p.add_argument("--no-nas-sweep", dest="nas_sweep", action="store_false",
+                   help="skip the n_action_steps sweep (1, 2, 3, 5, 10) of the final HierVLA")
+    p.add_argument("--no-curve", dest="curve", action="store_false",
+                   help="skip evaluating intermediate checkpoints (learning curve)")
+    p.add_argument("--quick", action="store_true",
+                   help="one task, 3 demos, 3 min training per policy, 2 eval episodes, no learning curve")
+    # Advanced (tests, smoke runs).
+    p.add_argument("--episode-length", type=int, default=None, help=argparse.SUPPRESS)
+    p.add_argument("--fixed-steps", type=int, default=None, help=argparse.SUPPRESS)
+    p.add_argument("--vlm-size", choices=("small", "tiny"), default=d.vlm_size, help=argparse.SUPPRESS)
+    p.add_argument("--n-checkpoints", type=int, default=d.n_checkpoints, help=argparse.SUPPRESS)
+    p.add_argument("--seed", type=int, default=d.seed, help=argparse.SUPPRESS)
+    p.add_argument("--init-state-offset", type=int, default=d.init_state_offset, help=argparse.SUPPRESS)
+    return p
+
+
+def settings_from_args(argv: list[str] | None = None) -> tuple[Settings, argparse.Namespace]:
+    p = parser()
+    args = p.parse_args(argv)
+    fields = set(Settings.__dataclass_fields__) - {"quick"}
+    s = Settings(**{k: getattr(args, k) for k in fields})
+    tokens = argv if argv is not None else sys.argv[1:]
+    given = {a.dest for a in p._actions
+             if any(t == o or t.startswith(o + "=") for o in a.option_strings for t in tokens)}
+    if args.quick:
+        s = quick_settings(s, given)
+    return s, args
+
+
+def main(argv: list[str] | None = None) -> int:
+    s, args = settings_from_args(argv)
+    try:
+        run_study(s, args.workdir, args.steps, args.results_dir)
+    except (ValueError, RuntimeError) as e:
+        print(f"hiervla-study: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("\ninterrupted: rerun the same command to continue", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

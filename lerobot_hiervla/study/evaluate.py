@@ -1,0 +1,121 @@
+"""The `eval` step: `lerobot-eval` per (policy variant, task), each into its own folder, resumable.
+
+Episode i of a task starts from LIBERO init state i, so `--eval.n_episodes=E` evaluates init states
+0..E-1, which the demos never used (recording starts at `init_state_offset`). A finished (variant, task)
+has `eval_info.json` and is skipped on rerun; an unfinished folder is removed and evaluated again.
+
+Variants: `<policy>` (its final checkpoint), `<hiervla>@nas<k>` (Table II: the final HierVLA checkpoint
+at `--policy.n_action_steps=k`; k=1 is the plain evaluation), `<policy>@step<N>` (an intermediate
+checkpoint, for the learning curve of HierVLA and the best peer).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+from lerobot_hiervla.study.ledger import Ledger, run_logged, tail
+from lerobot_hiervla.study.protocol import (
+    EVAL_OVERRIDES, NAS_SWEEP, Layout, Settings, base_policy, bin_path, subprocess_env,
+)
+from lerobot_hiervla.study.train import checkpoints, final_run_dir, last_checkpoint
+
+STATS_FILE = "policy_stats.json"
+
+
+def eval_info(layout: Layout, variant: str, task_id: int) -> dict | None:
+    p = layout.eval_dir(variant, task_id) / "eval_info.json"
+    return json.loads(p.read_text()) if p.is_file() else None
+
+
+def task_success(info: dict) -> tuple[int, int]:
+    """(successes, episodes) of a single-task eval_info.json."""
+    succ = [bool(s) for t in info.get("per_task", []) for s in t["metrics"]["successes"]]
+    return sum(succ), len(succ)
+
+
+def variant_success(layout: Layout, variant: str, task_ids) -> tuple[int, int, int]:
+    """(successes, episodes, tasks evaluated) over the tasks of `variant` evaluated so far."""
+    s = n = k = 0
+    for t in task_ids:
+        info = eval_info(layout, variant, t)
+        if info:
+            a, b = task_success(info)
+            s, n, k = s + a, n + b, k + 1
+    return s, n, k
+
+
+class Evaluator:
+    def __init__(self, settings: Settings, layout: Layout, ledger: Ledger, say=print):
+        self.s, self.L, self.ledger, self.say = settings, layout, ledger, say
+
+    def command(self, policy: str, ckpt: Path, task_id: int, out: Path, extra: list[str]) -> list[str]:
+        n = self.s.image_size
+        cmd = [bin_path("lerobot-eval"), f"--policy.path={ckpt}", "--policy.device=cpu", "--env.type=libero",
+               f"--env.task={self.s.suite}", f"--env.task_ids=[{task_id}]", f"--env.observation_height={n}",
+               f"--env.observation_width={n}", f"--eval.n_episodes={self.s.eval_episodes}", "--eval.batch_size=1",
+               f"--output_dir={out}", f"--seed={self.s.seed}", *EVAL_OVERRIDES.get(base_policy(policy), []), *extra]
+        if self.s.episode_length:
+            cmd.append(f"--env.episode_length={self.s.episode_length}")
+        return cmd
+
+    def one(self, variant: str, policy: str, ckpt: Path, task_id: int, extra: list[str] = ()) -> dict:
+        out = self.L.eval_dir(variant, task_id)
+        heartbeat = out.parent / f".task{task_id}.segment.json"
+        self.ledger.close_open_segment(heartbeat)
+        done = eval_info(self.L, variant, task_id)
+        if done:
+            self.say(f"[eval] {variant} task {task_id}: done earlier, skipped")
+            return done
+        shutil.rmtree(out, ignore_errors=True)
+        out.mkdir(parents=True)
+        log = self.L.logs / f"eval_{variant.replace('@', '_')}_task{task_id}.log"
+        env = subprocess_env({"HIERVLA_STATS_PATH": str(out / STATS_FILE)} if policy.startswith("hiervla") else {})
+        self.say(f"[eval] {variant} task {task_id}: {self.s.eval_episodes} episodes")
+        rec = run_logged(self.command(policy, ckpt, task_id, out, list(extra)), log, env, self.ledger,
+                         {"run": f"eval/{variant}/task{task_id}", "kind": "eval", "checkpoint": str(ckpt)}, heartbeat)
+        info = eval_info(self.L, variant, task_id)
+        if rec["returncode"] != 0 or info is None:
+            raise RuntimeError(f"lerobot-eval failed for {variant} task {task_id} (exit {rec['returncode']}); "
+                               f"log {log}:\n{tail(log)}")
+        a, b = task_success(info)
+        self.say(f"[eval] {variant} task {task_id}: {a}/{b} successes in {rec['wall_s']:.0f}s")
+        return info
+
+    def final_checkpoint(self, policy: str) -> Path | None:
+        state = final_run_dir(self.L, policy).parent / "state.json"
+        if not (state.exists() and json.loads(state.read_text()).get("done")):
+            return None
+        return last_checkpoint(final_run_dir(self.L, policy))
+
+    def run_all(self) -> list[str]:
+        """Every evaluation the settings ask for; returns the names of what could not be run and why."""
+        skipped = []
+        ready = {}
+        for p in self.s.policies:
+            ckpt = self.final_checkpoint(p)
+            if ckpt is None:
+                skipped.append(f"{p}: not evaluated, training not finished")
+                continue
+            ready[p] = ckpt
+            for t in self.s.task_ids:
+                self.one(p, p, ckpt, t)
+        for p, ckpt in ready.items():
+            if p == "hiervla" and self.s.nas_sweep:
+                for k in NAS_SWEEP[1:]:  # k=1 is the plain evaluation above
+                    for t in self.s.task_ids:
+                        self.one(f"{p}@nas{k}", p, ckpt, t, [f"--policy.n_action_steps={k}"])
+        if self.s.curve:
+            for p in self.curve_policies(ready):
+                ckpts = checkpoints(final_run_dir(self.L, p))
+                for step, ck in list(ckpts.items())[:-1]:  # the last one is the final evaluation
+                    for t in self.s.task_ids:
+                        self.one(f"{p}@step{step}", p, ck, t)
+        return skipped
+
+    def curve_policies(self, ready: dict) -> list[str]:
+        """HierVLA and the peer with the highest final success (ties: the order of --policies)."""
+        peers = [p for p in ready if base_policy(p) != "hiervla"]
+        best = max(peers, key=lambda p: variant_success(self.L, p, self.s.task_ids)[0], default=None)
+        return [p for p in ready if p == "hiervla"] + ([best] if best else [])

@@ -1,0 +1,119 @@
+"""Running the real CLIs as child processes, and the ledger of wall-clock time they used.
+
+The ledger (`<workdir>/ledger.jsonl`) gets one line per finished segment: run name, kind (`calibrate`,
+`train`, `eval`, `demos`), wall seconds, the step reached. While a child runs, a heartbeat file
+(`<run>/segment.json`) is rewritten every few seconds; if the study is killed, the next start closes that
+segment into the ledger at its last heartbeat, so resumed studies report the time actually spent.
+
+Children die with the study (Linux parent-death signal), so a killed study leaves no trainer behind.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import json
+import os
+import shlex
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+HEARTBEAT_S = float(os.environ.get("HIERVLA_STUDY_HEARTBEAT_S", "5"))
+_PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent() -> None:
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
+    except OSError:
+        pass
+
+
+class Ledger:
+    def __init__(self, path: Path):
+        self.path = Path(path)
+
+    def add(self, **record) -> None:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        with open(self.path, "a") as f:
+            f.write(json.dumps(record) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+
+    def records(self, run: str | None = None, kind: str | None = None) -> list[dict]:
+        if not self.path.exists():
+            return []
+        out = []
+        for line in self.path.read_text().splitlines():
+            try:
+                r = json.loads(line)
+            except json.JSONDecodeError:  # a line cut by a kill
+                continue
+            if (run is None or r.get("run") == run) and (kind is None or r.get("kind") == kind):
+                out.append(r)
+        return out
+
+    def wall_s(self, run: str, kinds=("calibrate", "train")) -> float:
+        return sum(r["wall_s"] for r in self.records(run) if r.get("kind") in kinds)
+
+    def close_open_segment(self, heartbeat: Path) -> None:
+        """A heartbeat left by a killed study: record its time (to the last beat) and remove it."""
+        if not heartbeat.exists():
+            return
+        try:
+            hb = json.loads(heartbeat.read_text())
+        except json.JSONDecodeError:
+            hb = None
+        if hb:
+            self.add(**{**hb["record"], "wall_s": round(hb["last"] - hb["start"], 1), "interrupted": True,
+                        "step": hb.get("step")})
+        heartbeat.unlink()
+
+
+def run_logged(cmd: list[str], log: Path, env: dict, ledger: Ledger, record: dict, heartbeat: Path,
+               deadline: float | None = None, progress=None) -> dict:
+    """Run `cmd` (stdin closed, output to `log`), beating `heartbeat`; stop it at `deadline` (epoch s).
+
+    `progress()` returns the step reached so far (stored with each beat). Returns the ledger record:
+    `record` + wall_s, returncode, stopped_at_deadline, step.
+    """
+    log.parent.mkdir(parents=True, exist_ok=True)
+    heartbeat.parent.mkdir(parents=True, exist_ok=True)
+    start = time.time()
+    stopped = False
+    with open(log, "a") as f:
+        f.write(f"\n$ {' '.join(cmd)}\n")
+        f.flush()
+        proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env,
+                                preexec_fn=_die_with_parent)
+        while True:
+            try:
+                proc.wait(timeout=HEARTBEAT_S)
+                break
+            except subprocess.TimeoutExpired:
+                pass
+            now = time.time()
+            beat = {"record": record, "start": start, "last": now, "pid": proc.pid,
+                    "step": progress() if progress else None}
+            tmp = heartbeat.with_suffix(".tmp")
+            tmp.write_text(json.dumps(beat))
+            os.replace(tmp, heartbeat)
+            if deadline is not None and now >= deadline:
+                stopped = True
+                proc.terminate()
+                try:
+                    proc.wait(timeout=30)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.wait()
+                break
+    out = {**record, "cmd": shlex.join(cmd), "wall_s": round(time.time() - start, 1), "returncode": proc.returncode,
+           "stopped_at_deadline": stopped, "step": progress() if progress else None}
+    ledger.add(**out)
+    heartbeat.unlink(missing_ok=True)
+    return out
+
+
+def tail(log: Path, n: int = 30) -> str:
+    return "\n".join(log.read_text(errors="replace").splitlines()[-n:]) if log.exists() else ""

@@ -1,0 +1,242 @@
+"""The study's protocol: settings and their defaults, the workdir layout, each policy's flags and why.
+
+Everything a reader needs to reproduce or judge the study is fixed here, before any evaluation is
+looked at: the policies' hyper-parameters are LeRobot's defaults or HierVLA's configuration defaults,
+narrowed only where this machine's compute or the offline setting requires it (`CHANGES` lists each
+change with its reason; the report prints that list).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+REPO_ID = "local/hiervla_study"
+POLICIES = ("hiervla", "smolvla", "act", "diffusion")
+# Ablations of HierVLA: name -> extra flags for both stages. Selectable with --policies.
+ABLATIONS = {
+    "hiervla_snn0": ["--policy.snn_loss_weight=0"],
+    "hiervla_h5": ["--policy.skill_horizon=5"],
+    "hiervla_h20": ["--policy.skill_horizon=20"],
+}
+KNOWN_POLICIES = POLICIES + tuple(ABLATIONS)
+NAS_SWEEP = (1, 2, 3, 5, 10)  # Table II: executed low-level steps per chunk (chunk size 10)
+STEPS = ("demos", "train", "eval", "report")
+HIERVLA_STAGE1_SHARE = 1 / 3  # of a HierVLA run's wall-clock budget; stage 2 gets what is left
+
+# Settings that define data or trained models: a rerun in the same workdir must not change them.
+FROZEN_FOR_DATA = ("suite", "task_ids", "demos_per_task", "init_state_offset", "image_size", "val_episodes")
+FROZEN_FOR_MODELS = ("train_minutes", "batch_size", "vlm_size", "fixed_steps", "n_checkpoints", "seed")
+FROZEN_FOR_EVAL = ("eval_episodes", "episode_length")
+
+
+@dataclass
+class Settings:
+    suite: str = "libero_object"
+    task_ids: list[int] = field(default_factory=lambda: [0, 1, 2, 3, 4])
+    policies: list[str] = field(default_factory=lambda: list(POLICIES))
+    train_minutes: float = 40.0
+    eval_episodes: int = 10
+    image_size: int = 128
+    demos_per_task: int = 40
+    init_state_offset: int = 10  # init states 0..offset-1 are never recorded: they are the eval states
+    val_episodes: int = 0  # recorded episodes per task held out of training (a validation split)
+    batch_size: int = 16
+    vlm_size: str = "small"  # "small" (the study's VLM) or "tiny" (vlm_factory's toy, for tests)
+    n_checkpoints: int = 5  # checkpoints per training run (the learning curve)
+    fixed_steps: int | None = None  # skip calibration and train exactly this many steps per run
+    episode_length: int | None = None  # lerobot-eval --env.episode_length (None = LeRobot's per-suite max)
+    nas_sweep: bool = True
+    curve: bool = True  # evaluate intermediate checkpoints of HierVLA and the best peer
+    seed: int = 0
+    quick: bool = False
+
+    def to_json(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def quick_settings(s: Settings, explicit: set[str]) -> Settings:
+    """`--quick`: one task, 3 demos, 3 min training per policy, 2 eval episodes (flags given win)."""
+    quick = dict(task_ids=s.task_ids[:1], demos_per_task=3, train_minutes=3.0, eval_episodes=2,
+                 n_checkpoints=2, curve=False)
+    for k, v in quick.items():
+        if k not in explicit:
+            setattr(s, k, v)
+    s.quick = True
+    return s
+
+
+class Layout:
+    """Where everything lives under the workdir."""
+
+    def __init__(self, workdir: str | Path):
+        self.root = Path(workdir).resolve()
+        self.settings = self.root / "study.json"
+        self.data = self.root / "data"
+        self.vlm = self.root / "vlm"
+        self.runs = self.root / "runs"
+        self.evals = self.root / "eval"
+        self.logs = self.root / "logs"
+        self.ledger = self.root / "ledger.jsonl"
+        self.skill_cache = self.root / "skill_cache"
+
+    def run(self, name: str) -> Path:
+        return self.runs / name
+
+    def eval_dir(self, variant: str, task_id: int) -> Path:
+        return self.evals / variant / f"task{task_id}"
+
+
+# ----------------------------------------------------------------------------------------- environment
+def subprocess_env(extra: dict | None = None) -> dict:
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
+           "PYOPENGL_PLATFORM": os.environ.get("PYOPENGL_PLATFORM", "egl"), "TOKENIZERS_PARALLELISM": "false"}
+    env.update(extra or {})
+    return env
+
+
+def bin_path(name: str) -> str:
+    candidate = Path(sys.executable).with_name(name)
+    return str(candidate) if candidate.exists() else name
+
+
+# ----------------------------------------------------------------------------------------- the VLM
+# The study's VLM: the SmolVLM classes at a size a 2-core CPU trains in minutes (~6 M parameters), larger
+# than the demo's toy (32-d vision, 64-d text at 64 px). Images at 128 px = the recorded image size, patch 16
+# -> 64 patches, pixel-shuffle 2 -> 16 tokens per image.
+SMALL_VLM = dict(
+    vision=dict(hidden_size=192, intermediate_size=768, num_hidden_layers=4, num_attention_heads=3,
+                image_size=128, patch_size=16),
+    text=dict(hidden_size=256, intermediate_size=768, num_hidden_layers=4, num_attention_heads=4,
+              num_key_value_heads=2, head_dim=64),
+    scale_factor=2,
+)
+
+
+def vlm_layers_and_size(vlm_size: str) -> tuple[int, int]:
+    if vlm_size == "tiny":
+        return 4, 64
+    return SMALL_VLM["text"]["num_hidden_layers"], SMALL_VLM["vision"]["image_size"]
+
+
+# ----------------------------------------------------------------------------------------- policy flags
+# Byte-level tokenizer: one token per character; LIBERO instructions are < 64 characters.
+TOKENS = 64
+
+HIERVLA_SIZE_FLAGS = [
+    "--policy.skill_dim=64", "--policy.skill_encoder_dim=128", "--policy.skill_encoder_heads=4",
+    "--policy.waypoint_hidden_dim=128", "--policy.low_level_dim=128", "--policy.low_level_layers=3",
+    "--policy.low_level_heads=4", "--policy.wrist_image_size=96", f"--policy.tokenizer_max_length={TOKENS}",
+]
+TINY_HIERVLA_SIZE_FLAGS = [
+    "--policy.skill_dim=16", "--policy.skill_encoder_dim=32", "--policy.skill_encoder_heads=4",
+    "--policy.waypoint_hidden_dim=32", "--policy.low_level_dim=32", "--policy.low_level_layers=1",
+    "--policy.low_level_heads=2", "--policy.wrist_image_size=32", f"--policy.tokenizer_max_length={TOKENS}",
+]
+
+# Test-only toy sizes of the peers (`--vlm-size tiny`, the plumbing test); never used by a real study.
+TINY_PEER_FLAGS = {
+    "act": ["--policy.dim_model=64", "--policy.dim_feedforward=128", "--policy.n_encoder_layers=1",
+            "--policy.chunk_size=10", "--policy.n_action_steps=10"],
+    "diffusion": ["--policy.down_dims=[16,32]", "--policy.horizon=16", "--policy.diffusion_step_embed_dim=16",
+                  "--policy.n_groups=4", "--policy.spatial_softmax_num_keypoints=4"],
+    "smolvla": ["--policy.chunk_size=10", "--policy.n_action_steps=10"],
+}
+
+# Every change to a policy's defaults, with its reason (printed in the report).
+CHANGES = {
+    "all": [
+        ("--policy.device=cpu", "the study machine has no GPU"),
+        ("--policy.push_to_hub=false", "offline; LeRobot's default push needs a hub repo id"),
+        ("--batch_size=16 (default) for every policy", "one batch size for all, the size that learned in a HierVLA trial here"),
+        ("--steps from a timed calibration", "equal wall-clock per policy; the LR schedules fit the step count"),
+    ],
+    "hiervla": [
+        ("stage 1 --policy.freeze_vlm_text=false --policy.freeze_vision_encoder=false",
+         "no pretrained VLM weights exist offline: a frozen random VLM learns nothing"),
+        ("small widths (skill 64, low level 128 x 3 layers, wrist 96 px, ...)",
+         "CPU budget; these sizes learned in a trial here"),
+        (f"--policy.tokenizer_max_length={TOKENS}", "the byte-level tokenizer spends one token per character"),
+        ("stage 2 --policy.skill_cache_dir=<workdir>/skill_cache", "cache inside the workdir; its build counts in the budget"),
+    ],
+    "smolvla": [
+        ("--policy.vlm_model_name=<workdir>/vlm --policy.load_vlm_weights=true",
+         "the same small random-init VLM folder as HierVLA, same starting weights"),
+        ("--policy.train_expert_only=false --policy.freeze_vision_encoder=false",
+         "SmolVLA freezes the whole VLM by default (pretrained features); a random VLM must be trained"),
+        ("--policy.num_vlm_layers=<all layers of the small VLM>", "the small VLM has fewer than the default 16"),
+        ("--policy.resize_imgs_with_padding=[S,S] (S = the VLM's image size)", "the default 512 is SigLIP-500M's size"),
+        (f"--policy.tokenizer_max_length={TOKENS}", "the byte-level tokenizer spends one token per character"),
+        ("VLM in bf16", "LeRobot loads the VLM in bf16 whenever load_vlm_weights=true (not a study choice)"),
+    ],
+    "act": [
+        ("--policy.pretrained_backbone_weights=null", "offline: the ImageNet ResNet-18 weights cannot be downloaded"),
+    ],
+    "diffusion": [
+        ("--policy.pretrained_backbone_weights=null", "offline: the ImageNet ResNet-18 weights cannot be downloaded"),
+        ("--policy.crop_shape only when the image is smaller than 84 px (0.875 x size)", "the crop must fit the image"),
+        ("evaluation with DDIM, 10 denoising steps (training unchanged)",
+         "DDPM-100 costs ~29 s per chunk on this CPU, ~15 h for the study's evaluation; DDIM-10 ~2.8 s"),
+    ],
+}
+
+EVAL_OVERRIDES = {
+    "diffusion": ["--policy.noise_scheduler_type=DDIM", "--policy.num_inference_steps=10"],
+}
+
+
+def base_policy(name: str) -> str:
+    return "hiervla" if name.startswith("hiervla") else name
+
+
+def train_flags(policy: str, settings: Settings, layout: Layout) -> list[str]:
+    """lerobot-train flags for `policy` (HierVLA: the flags shared by both stages)."""
+    common = ["--policy.device=cpu", "--policy.push_to_hub=false"]
+    n_layers, vlm_px = vlm_layers_and_size(settings.vlm_size)
+    kind = base_policy(policy)
+    if settings.vlm_size == "tiny":
+        common += TINY_PEER_FLAGS.get(kind, [])
+    if kind == "hiervla":
+        size = TINY_HIERVLA_SIZE_FLAGS if settings.vlm_size == "tiny" else HIERVLA_SIZE_FLAGS
+        return ["--policy.type=hiervla", f"--policy.vlm_model_name={layout.vlm}", "--policy.load_vlm_weights=true",
+                f"--policy.num_vlm_layers={n_layers}", *size, *ABLATIONS.get(policy, []), *common]
+    if kind == "smolvla":
+        return ["--policy.type=smolvla", f"--policy.vlm_model_name={layout.vlm}", "--policy.load_vlm_weights=true",
+                "--policy.train_expert_only=false", "--policy.freeze_vision_encoder=false",
+                f"--policy.num_vlm_layers={n_layers}", f"--policy.resize_imgs_with_padding=[{vlm_px},{vlm_px}]",
+                f"--policy.tokenizer_max_length={TOKENS}", *common]
+    if kind == "act":
+        return ["--policy.type=act", "--policy.pretrained_backbone_weights=null", *common]
+    if kind == "diffusion":
+        flags = ["--policy.type=diffusion", "--policy.pretrained_backbone_weights=null", *common]
+        if settings.image_size < 84:
+            c = int(0.875 * settings.image_size) // 4 * 4
+            flags.append(f"--policy.crop_shape=[{c},{c}]")
+        return flags
+    raise ValueError(f"unknown policy '{policy}'; known: {', '.join(KNOWN_POLICIES)}")
+
+
+def hiervla_stage_flags(stage: str, skill_checkpoint: Path | None, layout: Layout) -> list[str]:
+    if stage == "skill":
+        return ["--policy.stage=skill", "--policy.freeze_vlm_text=false", "--policy.freeze_vision_encoder=false"]
+    return ["--policy.stage=control", f"--policy.skill_checkpoint={skill_checkpoint}",
+            "--policy.use_skill_cache=true", f"--policy.skill_cache_dir={layout.skill_cache}",
+            "--policy.freeze_vlm_text=false", "--policy.freeze_vision_encoder=false"]
+
+
+def training_episodes(layout: Layout, settings: Settings) -> list[int] | None:
+    """Episode indices used for training: all but the last `val_episodes` of each task (None = all)."""
+    if settings.val_episodes <= 0:
+        return None
+    meta = json.loads((layout.data / "meta" / "hiervla_demos.json").read_text())["episodes"]
+    by_task: dict[int, list[int]] = {}
+    for e in meta:
+        by_task.setdefault(e["task_id"], []).append(e["episode_index"])
+    keep = []
+    for eps in by_task.values():
+        keep += sorted(eps)[: max(0, len(eps) - settings.val_episodes)]
+    return sorted(keep)

@@ -1,0 +1,202 @@
+"""The `report` step: `results.json` and `README.md` (tables, commands, plots) from what the workdir holds.
+
+Only measured numbers are written: a policy, sweep point or checkpoint that was not trained or evaluated
+is listed under "not run", never filled in.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import shlex
+from pathlib import Path
+
+from lerobot_hiervla.study.data import demos_command, recorded_episodes
+from lerobot_hiervla.study.evaluate import STATS_FILE, eval_info, task_success
+from lerobot_hiervla.study.ledger import Ledger
+from lerobot_hiervla.study.protocol import (
+    ABLATIONS, CHANGES, EVAL_OVERRIDES, NAS_SWEEP, Layout, Settings, base_policy, training_episodes,
+)
+from lerobot_hiervla.study.train import training_summary
+
+
+def machine() -> dict:
+    model = platform.processor()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {"cpu": model, "cores": os.cpu_count(), "gpu": None, "python": platform.python_version()}
+
+
+def video_frames(path: str) -> int | None:
+    try:
+        import av
+
+        with av.open(path) as c:
+            n = c.streams.video[0].frames
+            return n or sum(1 for _ in c.decode(video=0))
+    except Exception:  # a missing or unreadable video: the length is simply not reported
+        return None
+
+
+def task_result(layout: Layout, variant: str, task_id: int) -> dict | None:
+    info = eval_info(layout, variant, task_id)
+    if info is None:
+        return None
+    succ, n = task_success(info)
+    metrics = info["per_task"][0]["metrics"] if info.get("per_task") else {}
+    lengths = [video_frames(p) for p in metrics.get("video_paths", [])]
+    lengths = [x for x in lengths if x]
+    out = {"successes": succ, "episodes": n, "success_rate": succ / n if n else None,
+           "episode_successes": [bool(x) for x in metrics.get("successes", [])],
+           "mean_episode_length": round(sum(lengths) / len(lengths), 1) if lengths else None,
+           "episode_length_source": "rendered video frames" if lengths else None,
+           "eval_s": round(info.get("overall", {}).get("eval_s", 0.0), 1)}
+    stats = layout.eval_dir(variant, task_id) / STATS_FILE
+    if stats.is_file():
+        eps = json.loads(stats.read_text())["episodes"]
+        out["vlm_calls_per_episode"] = round(sum(e["vlm_calls"] for e in eps) / len(eps), 2) if eps else None
+        out["mean_episode_length"] = round(sum(e["steps"] for e in eps) / len(eps), 1) if eps else None
+        out["episode_length_source"] = "policy steps (HIERVLA_STATS_PATH)"
+    return out
+
+
+def variant_results(layout: Layout, variant: str, task_ids) -> dict:
+    per_task = {str(t): r for t in task_ids if (r := task_result(layout, variant, t))}
+    s = sum(r["successes"] for r in per_task.values())
+    n = sum(r["episodes"] for r in per_task.values())
+    vlm = [r["vlm_calls_per_episode"] for r in per_task.values() if r.get("vlm_calls_per_episode") is not None]
+    return {"per_task": per_task, "successes": s, "episodes": n, "success_rate": s / n if n else None,
+            "tasks_evaluated": len(per_task), "vlm_calls_per_episode": round(sum(vlm) / len(vlm), 2) if vlm else None}
+
+
+def curve(layout: Layout, policy: str, task_ids, final: dict) -> list[dict]:
+    """(training wall s, steps, success) per evaluated checkpoint; HierVLA's time includes stage 1."""
+    runs = [f"{policy}/stage1", f"{policy}/stage2"] if base_policy(policy) == "hiervla" else [policy]
+    offset = sum(json.loads((layout.run(r) / "state.json").read_text()).get("wall_s", 0)
+                 for r in runs[:-1] if (layout.run(r) / "state.json").exists())
+    state_p = layout.run(runs[-1]) / "state.json"
+    if not state_p.exists():
+        return []
+    state = json.loads(state_p.read_text())
+    points = []
+    for step, t in sorted(state.get("checkpoint_times", {}).items(), key=lambda kv: int(kv[0])):
+        is_last = int(step) == state.get("steps_reached")
+        r = final if is_last else variant_results(layout, f"{policy}@step{int(step)}", task_ids)
+        if r.get("episodes"):
+            points.append({"step": int(step), "train_wall_s": round(offset + t, 1), "success_rate": r["success_rate"],
+                           "episodes": r["episodes"]})
+    return points
+
+
+def collect(s: Settings, layout: Layout, ledger: Ledger) -> dict:
+    eps = recorded_episodes(layout)
+    keep = training_episodes(layout, s) if eps else None
+    train_states = {}
+    for e in eps:
+        if e["task_id"] in s.task_ids and (keep is None or e["episode_index"] in keep):
+            train_states.setdefault(str(e["task_id"]), []).append(e["init_state_index"])
+    res = {"suite": s.suite, "task_ids": s.task_ids, "image_size": s.image_size, "settings": s.to_json(),
+           "train_init_states": {t: sorted(v) for t, v in train_states.items()},
+           "eval_init_states": list(range(s.eval_episodes)), "machine": machine(), "policies": {},
+           "nas_sweep": {}, "ablations": [p for p in s.policies if p in ABLATIONS], "learning_curves": {},
+           "changes_from_defaults": {k: [{"change": c, "reason": r} for c, r in v] for k, v in CHANGES.items()},
+           "eval_overrides": EVAL_OVERRIDES, "not_run": []}
+    for p in s.policies:
+        tr = training_summary(layout, ledger, p)
+        ev = variant_results(layout, p, s.task_ids)
+        res["policies"][p] = {"training": tr, "train_wall_s": round(sum(r["wall_s"] for r in tr.values()), 1),
+                              "train_steps": {k: v["steps"] for k, v in tr.items()}, "eval": ev}
+        if not all(r["done"] for r in tr.values()):
+            res["not_run"].append(f"{p}: training not finished")
+        if ev["tasks_evaluated"] < len(s.task_ids):
+            res["not_run"].append(f"{p}: evaluated on {ev['tasks_evaluated']}/{len(s.task_ids)} tasks")
+        pts = curve(layout, p, s.task_ids, ev)
+        if len(pts) > 1:
+            res["learning_curves"][p] = pts
+    if "hiervla" in s.policies:
+        for k in NAS_SWEEP:
+            r = res["policies"]["hiervla"]["eval"] if k == 1 else variant_results(layout, f"hiervla@nas{k}", s.task_ids)
+            if r["episodes"]:
+                res["nas_sweep"][str(k)] = {"success_rate": r["success_rate"], "successes": r["successes"],
+                                            "episodes": r["episodes"], "vlm_calls_per_episode": r["vlm_calls_per_episode"],
+                                            "per_task": {t: v["success_rate"] for t, v in r["per_task"].items()}}
+            else:
+                why = "disabled (--no-nas-sweep)" if not s.nas_sweep else "not evaluated"
+                res["not_run"].append(f"hiervla n_action_steps={k}: {why}")
+    if not res["learning_curves"]:
+        why = "disabled (--no-curve)" if not s.curve else "no intermediate checkpoints evaluated"
+        res["not_run"].append(f"learning curves: {why}")
+    return res
+
+
+def write_report(s: Settings, layout: Layout, ledger: Ledger, results_dir: Path) -> dict:
+    from lerobot_hiervla.study.figures import contact_sheet, curve_plot, success_plot
+
+    results_dir.mkdir(parents=True, exist_ok=True)
+    res = collect(s, layout, ledger)
+    figs = {"success": success_plot(res, results_dir / "success_per_task.png"),
+            "curve": curve_plot(res, results_dir / "learning_curve.png"),
+            "contact_sheet": contact_sheet(layout, s, results_dir / "hiervla_episodes.png")}
+    res["figures"] = {k: v.name for k, v in figs.items() if v}
+    if not figs["contact_sheet"]:
+        res["not_run"].append("contact sheet: no HierVLA eval videos with both a success and a failure")
+    (results_dir / "results.json").write_text(json.dumps(res, indent=1))
+    (results_dir / "README.md").write_text(markdown(res, s, layout))
+    return res
+
+
+def pct(x) -> str:
+    return "–" if x is None else f"{100 * x:.1f}"
+
+
+def markdown(res: dict, s: Settings, layout: Layout) -> str:
+    tasks = s.task_ids
+    m = res["machine"]
+    lines = [f"# HierVLA vs LeRobot's policies on LIBERO ({s.suite}, tasks {', '.join(map(str, tasks))})", "",
+             f"Machine: {m['cpu']}, {m['cores']} cores, no GPU. Images {s.image_size} px. Training: every policy from "
+             f"random initialisation on the same demonstrations, "
+             f"{f'a fixed {s.fixed_steps} steps per run' if s.fixed_steps else f'{s.train_minutes:g} min wall-clock each'}"
+             f" (batch {s.batch_size}). Evaluation: "
+             f"`lerobot-eval`, init states 0..{s.eval_episodes - 1} per task (never used for training: demos start at "
+             f"init state {s.init_state_offset}).", "",
+             "## Success rate (%) per task (Table I style)", "",
+             "| policy | " + " | ".join(f"task {t}" for t in tasks) + " | all | episodes | train steps | train wall s | VLM calls / ep |",
+             "|---|" + "---:|" * (len(tasks) + 5)]
+    for p, r in res["policies"].items():
+        ev = r["eval"]
+        cells = [pct(ev["per_task"][str(t)]["success_rate"]) if str(t) in ev["per_task"] else "not run" for t in tasks]
+        steps = " + ".join(str(v) for v in r["train_steps"].values())
+        vlm = ev["vlm_calls_per_episode"] if ev["vlm_calls_per_episode"] is not None else "–"
+        lines.append(f"| {p} | " + " | ".join(cells) + f" | {pct(ev['success_rate'])} | {ev['episodes']} | {steps} | "
+                     f"{r['train_wall_s']:.0f} | {vlm} |")
+    if res["nas_sweep"]:
+        lines += ["", "## HierVLA, executed low-level steps per chunk (Table II style)", "",
+                  "| n_action_steps | success % | episodes | VLM calls / ep |", "|---:|---:|---:|---:|"]
+        for k, r in res["nas_sweep"].items():
+            lines.append(f"| {k} | {pct(r['success_rate'])} | {r['episodes']} | {r['vlm_calls_per_episode'] or '–'} |")
+    figs = res.get("figures", {})
+    for key, title in (("success", "Success per policy and task"), ("curve", "Learning curve"),
+                       ("contact_sheet", "HierVLA: a successful (top) and a failed (bottom) episode")):
+        if key in figs:
+            lines += ["", f"## {title}", "", f"![{title}]({figs[key]})"]
+    lines += ["", "## Changes from each policy's defaults", ""]
+    for p, changes in res["changes_from_defaults"].items():
+        for c in changes:
+            lines.append(f"- **{p}**: `{c['change']}`: {c['reason']}")
+    lines += ["", "## Not run", ""] + [f"- {x}" for x in res["not_run"] or ["(everything the settings ask for ran)"]]
+    lines += ["", "## Commands", "", "```bash", shlex.join(demos_command(s, layout))]
+    seen = set()
+    for rec in Ledger(layout.ledger).records():
+        key = rec["run"].rsplit("/task", 1)[0] if rec.get("kind") == "eval" else (rec.get("run"), rec.get("kind"))
+        if rec.get("cmd") and key not in seen and rec.get("kind") != "demos":
+            seen.add(key)
+            lines.append(rec["cmd"])
+    lines += [f"hiervla-study --workdir {layout.root}  # runs all of the above, skipping what is done",
+              "```", "", "Numbers come from `results.json`, written by `hiervla-study --steps report`."]
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,199 @@
+"""The `train` step: every policy trained by `lerobot-train` for the same wall-clock budget, resumably.
+
+Turning minutes into steps: each run starts with a short calibration segment (`CALIB_STEPS` steps, logged
+every step, one checkpoint). Its per-step time and start-up cost give the step count that fits the rest of
+the budget; training then resumes from that checkpoint with `--steps=<target>` (LR schedules are built for
+the target; only the calibration steps ran under a schedule scaled to themselves) and `--save_freq` giving
+`n_checkpoints` checkpoints. A deadline stops the trainer when the budget is spent, keeping the last
+checkpoint. A rerun resumes with `--resume=true --config_path=<run>/train/checkpoints/last/...`.
+
+`<run>/state.json` holds the plan (target steps, save frequency, measured step time) and, once finished,
+`done` with the steps reached; `<run>/checkpoint_times.json` the training wall-clock at which each
+checkpoint appeared (for the learning curve).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import shutil
+import statistics
+import time
+from pathlib import Path
+
+from lerobot_hiervla.study.ledger import Ledger, run_logged, tail
+from lerobot_hiervla.study.protocol import (
+    HIERVLA_STAGE1_SHARE, REPO_ID, Layout, Settings, base_policy, bin_path, hiervla_stage_flags,
+    subprocess_env, train_flags, training_episodes,
+)
+
+CALIB_STEPS = 10  # 5 with --quick
+SAFETY = 0.95  # fraction of the remaining budget the step count is planned for
+LOG_FREQ = 25
+
+
+def checkpoints(out: Path) -> dict[int, Path]:
+    """{step: pretrained_model folder} of the finished checkpoints of a lerobot-train output dir."""
+    found = {}
+    for d in (out / "checkpoints").glob("[0-9]*"):
+        model = d / "pretrained_model"
+        state = d / "training_state" / "training_step.json"
+        if (model / "config.json").is_file() and state.is_file():
+            found[json.loads(state.read_text())["step"]] = model
+    return dict(sorted(found.items()))
+
+
+def last_checkpoint(out: Path) -> Path | None:
+    """The newest complete checkpoint (`checkpoints/last` unless a kill came between a save and the link)."""
+    last = out / "checkpoints" / "last" / "pretrained_model"
+    done = checkpoints(out)
+    if (last / "train_config.json").is_file() and last.resolve() == done.get(max(done, default=-1), Path()).resolve():
+        return last
+    return done[max(done)] if done else None
+
+
+def step_seconds(log: Path) -> float | None:
+    """Median (update + data) seconds per step from a log written with --log_freq=1 (warm-up skipped)."""
+    times = [float(a) + float(b) for a, b in re.findall(r"updt_s:([\d.]+) data_s:([\d.]+)", log.read_text())]
+    times = times[2:] or times
+    return statistics.median(times) if times else None
+
+
+class Trainer:
+    def __init__(self, settings: Settings, layout: Layout, ledger: Ledger, say=print):
+        self.s, self.L, self.ledger, self.say = settings, layout, ledger, say
+
+    # ------------------------------------------------------------------------------------------- one run
+    def dataset_flags(self) -> list[str]:
+        flags = [f"--dataset.repo_id={REPO_ID}", f"--dataset.root={self.L.data}"]
+        eps = training_episodes(self.L, self.s)
+        if eps is not None:
+            flags.append(f"--dataset.episodes=[{','.join(map(str, eps))}]")
+        return flags
+
+    def run(self, name: str, flags: list[str], budget_s: float) -> dict:
+        """Train run `name` (a folder under runs/) within `budget_s` wall seconds; returns its state."""
+        run_dir = self.L.run(name)
+        out, heartbeat, state_path = run_dir / "train", run_dir / "segment.json", run_dir / "state.json"
+        run_dir.mkdir(parents=True, exist_ok=True)
+        self.ledger.close_open_segment(heartbeat)
+        state = json.loads(state_path.read_text()) if state_path.exists() else {}
+        if state.get("done"):
+            self.say(f"[train] {name}: done earlier ({state['steps_reached']} steps, {state['wall_s']:.0f}s), skipped")
+            return state
+        times_path = run_dir / "checkpoint_times.json"
+        ckpt_times = json.loads(times_path.read_text()) if times_path.exists() else {}
+        env = subprocess_env()
+        log = self.L.logs / f"train_{name.replace('/', '_')}.log"
+        fixed = self.s.fixed_steps
+        calib = 5 if self.s.quick else CALIB_STEPS
+
+        def save_state():
+            tmp = state_path.with_suffix(".tmp")
+            tmp.write_text(json.dumps(state, indent=1))
+            tmp.replace(state_path)
+
+        def progress(spent_before: float, seg_start: float):
+            def beat():
+                for step in checkpoints(out):
+                    if str(step) not in ckpt_times:
+                        ckpt_times[str(step)] = round(spent_before + time.time() - seg_start, 1)
+                        times_path.write_text(json.dumps(ckpt_times, indent=1))
+                return max(checkpoints(out), default=0)
+            return beat
+
+        def segment(cmd: list[str], kind: str, deadline: float | None):
+            spent = self.ledger.wall_s(name)
+            rec = run_logged(cmd, log, env, self.ledger, {"run": name, "kind": kind}, heartbeat, deadline,
+                             progress(spent, time.time()))
+            if rec["returncode"] != 0 and not rec["stopped_at_deadline"]:
+                raise RuntimeError(f"lerobot-train failed for {name} (exit {rec['returncode']}); log {log}:\n"
+                                   + tail(log))
+            return rec
+
+        base = [bin_path("lerobot-train"), *flags, *self.dataset_flags(), f"--batch_size={self.s.batch_size}",
+                "--num_workers=1", "--wandb.enable=false", f"--seed={self.s.seed}", f"--output_dir={out}"]
+        restarts = 0
+        while True:
+            last = last_checkpoint(out)
+            step_now = max(checkpoints(out), default=0)
+            remaining = budget_s - self.ledger.wall_s(name)
+            target = state.get("target_steps")
+            if target is not None and step_now >= target:
+                reason = "steps"
+            elif fixed is None and remaining <= 0 and (step_now > 0 or restarts > 0):
+                reason = "budget"
+            else:
+                reason = None
+            if reason:
+                break
+            deadline = None if fixed else time.time() + max(remaining, 0)
+            if last is None:  # nothing to resume: (re)start from scratch
+                shutil.rmtree(out, ignore_errors=True)
+                restarts += 1
+                first = fixed if fixed else calib
+                save_freq = math.ceil(fixed / self.s.n_checkpoints) if fixed else calib
+                if fixed:
+                    state.update(target_steps=fixed, save_freq=save_freq)
+                    save_state()
+                self.say(f"[train] {name}: start ({'fixed ' + str(fixed) if fixed else 'calibration'} steps)")
+                segment([*base, f"--steps={first}", f"--save_freq={save_freq}",
+                         f"--log_freq={LOG_FREQ if fixed else 1}"], "train" if fixed else "calibrate",
+                        None if fixed else deadline + 120)  # calibration may overrun a tiny budget
+                continue
+            if target is None:  # calibrated: plan the step count for the rest of the budget
+                per_step = step_seconds(log) or 1.0
+                calib_wall = self.ledger.wall_s(name)
+                startup = max(0.0, calib_wall - step_now * per_step)
+                left = budget_s - calib_wall - startup
+                target = step_now + max(0, int(left / per_step * SAFETY))
+                state.update(target_steps=target, save_freq=max(1, math.ceil(target / self.s.n_checkpoints)),
+                             per_step_s=round(per_step, 4), startup_s=round(startup, 1),
+                             calibration_wall_s=round(calib_wall, 1))
+                save_state()
+                self.say(f"[train] {name}: {per_step:.3f}s/step, start-up {startup:.0f}s -> {target} steps")
+                continue
+            self.say(f"[train] {name}: resume at step {step_now}/{target} ({remaining:.0f}s of budget left)")
+            segment([bin_path("lerobot-train"), "--resume=true", f"--config_path={last / 'train_config.json'}",
+                     f"--steps={target}", f"--save_freq={state['save_freq']}", f"--log_freq={LOG_FREQ}"],
+                    "train", deadline)
+
+        ckpts = checkpoints(out)
+        state.update(done=True, finished_by=reason, steps_reached=max(ckpts, default=0),
+                     wall_s=round(self.ledger.wall_s(name), 1), budget_s=round(budget_s, 1),
+                     checkpoints={str(k): str(v) for k, v in ckpts.items()}, checkpoint_times=ckpt_times)
+        save_state()
+        self.say(f"[train] {name}: finished by {reason}: {state['steps_reached']} steps in {state['wall_s']:.0f}s")
+        return state
+
+    # ----------------------------------------------------------------------------------------- policies
+    def train_policy(self, policy: str) -> dict:
+        budget = self.s.train_minutes * 60
+        flags = train_flags(policy, self.s, self.L)
+        if base_policy(policy) != "hiervla":
+            return {"runs": {"train": self.run(policy, flags, budget)}}
+        s1 = self.run(f"{policy}/stage1", [*flags, *hiervla_stage_flags("skill", None, self.L)],
+                      budget * HIERVLA_STAGE1_SHARE)
+        skill = last_checkpoint(self.L.run(f"{policy}/stage1") / "train")
+        s2_budget = budget - self.ledger.wall_s(f"{policy}/stage1")
+        s2 = self.run(f"{policy}/stage2", [*flags, *hiervla_stage_flags("control", skill, self.L)], s2_budget)
+        return {"runs": {"stage1": s1, "stage2": s2}}
+
+
+def final_run_dir(layout: Layout, policy: str) -> Path:
+    sub = "stage2" if base_policy(policy) == "hiervla" else ""
+    return (layout.run(policy) / sub / "train") if sub else layout.run(policy) / "train"
+
+
+def training_summary(layout: Layout, ledger: Ledger, policy: str) -> dict:
+    """Steps reached and wall seconds per run of `policy` (from the run states and the ledger)."""
+    names = [f"{policy}/stage1", f"{policy}/stage2"] if base_policy(policy) == "hiervla" else [policy]
+    out = {}
+    for n in names:
+        sp = layout.run(n) / "state.json"
+        st = json.loads(sp.read_text()) if sp.exists() else {}
+        out[n] = {"done": bool(st.get("done")), "steps": st.get("steps_reached"), "target_steps": st.get("target_steps"),
+                  "wall_s": round(ledger.wall_s(n), 1), "finished_by": st.get("finished_by"),
+                  "per_step_s": st.get("per_step_s"), "segments": len(ledger.records(n))}
+    return out

@@ -1,0 +1,127 @@
+"""`hiervla-study` end to end at toy size: real simulator, real `hiervla-demos`, `lerobot-train`, `lerobot-eval`.
+
+One workdir goes through: (1) `--steps demos train`, SIGKILLed once ACT's first checkpoint exists;
+(2) the same command with every step: ACT resumes from its checkpoint, the evaluations and the report
+run; (3) a rerun: every step is skipped; (4) a rerun with a conflicting setting is refused. ~6-8 min here.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+BIN = Path(sys.executable).parent
+STEPS = 12  # fixed per run, a checkpoint every 2 steps
+FLAGS = ["--quick", "--policies", "hiervla", "act", "--demos-per-task", "1", "--eval-episodes", "1",
+         "--episode-length", "10", "--image-size", "64", "--vlm-size", "tiny", "--fixed-steps", str(STEPS),
+         "--n-checkpoints", "6", "--batch-size", "4", "--no-nas-sweep"]
+ENV = {**os.environ, "HIERVLA_STUDY_HEARTBEAT_S": "0.5"}
+
+
+def study(workdir: Path, results: Path, *extra: str, timeout: int = 900) -> subprocess.CompletedProcess:
+    return subprocess.run([BIN / "hiervla-study", *FLAGS, "--workdir", str(workdir), "--results-dir", str(results),
+                           *extra], capture_output=True, text=True, timeout=timeout, stdin=subprocess.DEVNULL, env=ENV)
+
+
+def ledger(workdir: Path) -> list[dict]:
+    return [json.loads(x) for x in (workdir / "ledger.jsonl").read_text().splitlines()]
+
+
+def first_checkpoint(run: Path) -> bool:
+    return any(run.glob("train/checkpoints/[0-9]*/training_state/training_step.json"))
+
+
+@pytest.fixture(scope="module")
+def killed_then_resumed(tmp_path_factory):
+    wd = tmp_path_factory.mktemp("study") / "wd"
+    results = wd.parent / "results"
+    cmd = [BIN / "hiervla-study", *FLAGS, "--workdir", str(wd), "--results-dir", str(results), "--steps", "demos", "train"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=ENV)
+    deadline = time.time() + 900
+    while not first_checkpoint(wd / "runs" / "act") and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.1)
+    alive = proc.poll() is None
+    proc.send_signal(signal.SIGKILL)
+    first_out = proc.communicate()[0].decode()
+    assert alive, f"the study ended before ACT's first checkpoint:\n{first_out[-3000:]}"
+    killed_at = max(json.loads(p.read_text())["step"]
+                    for p in (wd / "runs" / "act").glob("train/checkpoints/[0-9]*/training_state/training_step.json"))
+    second = study(wd, results)
+    assert second.returncode == 0, (second.stdout + second.stderr)[-4000:]
+    return wd, results, killed_at, second
+
+
+@pytest.mark.slow
+@pytest.mark.sim
+def test_killed_training_resumes_from_its_checkpoint(killed_then_resumed):
+    wd, _, killed_at, second = killed_then_resumed
+    assert killed_at < STEPS  # the kill came mid-training
+    act = [r for r in ledger(wd) if r["run"] == "act"]
+    assert any(r.get("interrupted") for r in act)  # the killed segment was recorded from its heartbeat
+    resumed = [r for r in act if "--resume=true" in r.get("cmd", "")]
+    assert resumed and resumed[0]["returncode"] == 0
+    assert "checkpoints/" in resumed[0]["cmd"] and "train_config.json" in resumed[0]["cmd"]
+    assert f"[train] act: resume at step {killed_at}/{STEPS}" in second.stdout
+    state = json.loads((wd / "runs" / "act" / "state.json").read_text())
+    assert state["done"] and state["steps_reached"] == STEPS
+    assert state["wall_s"] == pytest.approx(sum(r["wall_s"] for r in act), abs=0.2)
+    assert sorted(map(int, state["checkpoints"])) == list(range(2, STEPS + 1, 2))
+    # HierVLA's two stages finished in the first (killed) call and were not trained again.
+    assert "[train] hiervla/stage1: done earlier" in second.stdout
+    assert "[train] hiervla/stage2: done earlier" in second.stdout
+
+
+@pytest.mark.slow
+@pytest.mark.sim
+def test_every_step_writes_its_outputs(killed_then_resumed):
+    wd, results, _, _ = killed_then_resumed
+    settings = json.loads((wd / "study.json").read_text())
+    assert settings["task_ids"] == [0] and settings["image_size"] == 64 and settings["quick"]
+    meta = json.loads((wd / "data" / "meta" / "hiervla_demos.json").read_text())["episodes"]
+    assert len(meta) == 1 and meta[0]["init_state_index"] >= 10  # eval init states 0..9 never recorded
+    assert (wd / "vlm" / "model.safetensors").is_file() and (wd / "vlm" / "preprocessor_config.json").is_file()
+    s2 = json.loads((wd / "runs" / "hiervla" / "stage2" / "state.json").read_text())
+    assert s2["done"] and s2["steps_reached"] == STEPS
+    assert any((wd / "skill_cache").iterdir())  # the stage-2 cache lives in the workdir
+    for policy in ("hiervla", "act"):
+        info = json.loads((wd / "eval" / policy / "task0" / "eval_info.json").read_text())
+        assert info["overall"]["n_episodes"] == 1
+    stats = json.loads((wd / "eval" / "hiervla" / "task0" / "policy_stats.json").read_text())
+    assert stats["episodes"][0]["steps"] == 10
+    res = json.loads((results / "results.json").read_text())
+    assert res["eval_init_states"] == [0] and res["train_init_states"]["0"] == [meta[0]["init_state_index"]]
+    for policy in ("hiervla", "act"):
+        p = res["policies"][policy]
+        assert p["eval"]["episodes"] == 1 and p["eval"]["tasks_evaluated"] == 1
+        assert all(v == STEPS for v in p["train_steps"].values()) and p["train_wall_s"] > 0
+    assert res["policies"]["hiervla"]["eval"]["vlm_calls_per_episode"] == stats["episodes"][0]["vlm_calls"]
+    assert "hiervla n_action_steps=2: disabled (--no-nas-sweep)" in res["not_run"]
+    readme = (results / "README.md").read_text()
+    assert "| hiervla |" in readme and "| act |" in readme and "lerobot-eval" in readme
+    assert (results / "success_per_task.png").stat().st_size > 1000
+
+
+@pytest.mark.slow
+@pytest.mark.sim
+def test_rerun_skips_everything_and_conflicts_are_refused(killed_then_resumed):
+    wd, results, _, _ = killed_then_resumed
+    before = [r for r in ledger(wd) if r["kind"] in ("train", "calibrate", "eval", "demos")]
+    info = wd / "eval" / "act" / "task0" / "eval_info.json"
+    mtime = info.stat().st_mtime_ns
+    third = study(wd, results)
+    assert third.returncode == 0, (third.stdout + third.stderr)[-3000:]
+    assert "recorded earlier, skipped" in third.stdout
+    for run in ("hiervla/stage1", "hiervla/stage2", "act"):
+        assert f"[train] {run}: done earlier" in third.stdout
+    assert "[eval] act task 0: done earlier, skipped" in third.stdout
+    assert [r for r in ledger(wd) if r["kind"] in ("train", "calibrate", "eval", "demos")] == before
+    assert info.stat().st_mtime_ns == mtime
+    refused = study(wd, results, "--image-size", "32", "--steps", "report")
+    assert refused.returncode == 2 and "--image-size=32 conflicts with 64" in refused.stderr
