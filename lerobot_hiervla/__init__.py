@@ -4,8 +4,13 @@ Importing this package registers the `hiervla` policy type (config + processor s
 The heavy modules (VLM, torchvision) load only when a policy is built.
 """
 
+from pathlib import Path
+
 from .configuration_hiervla import HierVLAConfig
 from .processor_hiervla import HierVLAInputCheckStep, make_hiervla_pre_post_processors
 
 __version__ = "0.1.0"
-__all__ = ["HierVLAConfig", "HierVLAInputCheckStep", "make_hiervla_pre_post_processors", "__version__"]
+# The repository's draccus configs (training stages, LIBERO eval), for `--config_path`.
+CONFIGS_DIR = Path(__file__).resolve().parent.parent / "configs"
+__all__ = ["CONFIGS_DIR", "HierVLAConfig", "HierVLAInputCheckStep", "make_hiervla_pre_post_processors",
+           "__version__"]

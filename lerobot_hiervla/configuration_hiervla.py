@@ -7,11 +7,14 @@ LIBERO's conventions: 20 Hz control, 256² side (`agentview`) + wrist cameras, a
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 
 from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
 from lerobot.optim.optimizers import AdamWConfig
-from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
+from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig, LRSchedulerConfig
+
+from .state_features import ROTATION_MODES
 
 STAGES = ("skill", "control", "joint")
 SMOLVLM2_500M = "HuggingFaceTB/SmolVLM2-500M-Video-Instruct"
@@ -31,10 +34,17 @@ class HierVLAConfig(PreTrainedConfig):
     # First `eef_pose_dims` entries of `observation.state` are the EEF pose (LIBERO: xyz + axis-angle);
     # the rest are the gripper state (LIBERO: 2 finger joints). Waypoints are (pose, gripper).
     eef_pose_dims: int = 6
+    # How the pose's orientation is stored: "axis_angle" (LIBERO; pose dims 3:6) is mapped to a continuous
+    # 6-D rotation before anything compares or regresses states (see state_features.py); "none" treats
+    # every pose dim as Euclidean.
+    state_rotation: str = "axis_angle"
     normalization_mapping: dict[str, NormalizationMode] = field(
         default_factory=lambda: {
             "VISUAL": NormalizationMode.IDENTITY,  # images stay in [0, 1]; each encoder rescales itself
-            "STATE": NormalizationMode.MEAN_STD,
+            # The policy maps the raw state to continuous features and normalises those itself, with
+            # statistics fitted on the training data and saved in the checkpoint (state_features.py);
+            # a normalised axis-angle cannot be turned back into a rotation, so STATE must stay raw.
+            "STATE": NormalizationMode.IDENTITY,
             "ACTION": NormalizationMode.MEAN_STD,
         }
     )
@@ -48,8 +58,13 @@ class HierVLAConfig(PreTrainedConfig):
     # LM layers kept: SmolVLA shows the first half of SmolVLM2's 32 layers carries the features a policy
     # needs, at half the cost. 0 keeps all layers.
     num_vlm_layers: int = 16
-    freeze_vision_encoder: bool = True  # SigLIP is 80 % of the VLM's cost; frozen as in SmolVLA
-    freeze_vlm_text: bool = True  # the paper's VLM is a feature extractor for a light skill encoder
+    # Freezing fits *pretrained* VLM weights only: SigLIP is 80 % of the VLM's cost and is frozen as in
+    # SmolVLA, and the paper's VLM is a feature extractor for a light skill encoder. A VLM whose weights are
+    # random (built from a config, `load_vlm_weights=false`, or a local folder of untrained weights) learns
+    # nothing while frozen: train it in stage 1 with --policy.freeze_vision_encoder=false
+    # --policy.freeze_vlm_text=false (the learning-study configs do).
+    freeze_vision_encoder: bool = True
+    freeze_vlm_text: bool = True
     # Square image size fed to the VLM; None = the VLM's own (512 for SmolVLM2). Resize-with-pad, no tiling.
     vlm_image_size: int | None = None
     tokenizer_max_length: int = 48  # LIBERO instructions are < 20 words
@@ -89,11 +104,15 @@ class HierVLAConfig(PreTrainedConfig):
     time_sampling_beta_beta: float = 1.0
 
     # ---------------------------------------------------------------- training stages
-    stage: str = "skill"  # "skill" (stage 1), "control" (stage 2, high level frozen) or "joint"
+    # "skill" (stage 1), "control" (stage 2, high level frozen) or "joint" (both levels at once; needs
+    # skill_horizon=1, because a training sample carries the images of one frame only, and a low level
+    # trained at k = 0 alone would run untrained at k = 1..H-1 at inference).
+    stage: str = "skill"
     # Stage-1 `pretrained_model` folder (or hub id) whose high level + waypoint decoder stage 2 starts from.
     skill_checkpoint: str | None = None
     # Stage 2 with a frozen high level: compute z once per dataset frame and reuse it every epoch, so the
-    # VLM never runs while training the low level. False runs the VLM on every batch (k = 0 only).
+    # VLM never runs while training the low level, and the low level trains at every step k of a horizon
+    # from z of the horizon's first frame t - k. Stage 2 requires it (the frame t - k is not in the batch).
     use_skill_cache: bool = True
     skill_cache_dir: str | None = None  # None = ~/.cache/lerobot_hiervla/skill_cache
     skill_cache_batch_size: int = 16
@@ -112,8 +131,9 @@ class HierVLAConfig(PreTrainedConfig):
     optimizer_eps: float = 1e-8
     optimizer_weight_decay: float = 1e-4
     optimizer_grad_clip_norm: float = 10.0
-    scheduler_warmup_steps: int = 500
-    scheduler_decay_steps: int = 30_000
+    scheduler_warmup_steps: int = 500  # capped at a tenth of the run when the decay follows --steps
+    # Cosine decay length; None = the run's own --steps, so the schedule ends where training ends.
+    scheduler_decay_steps: int | None = None
     scheduler_decay_lr: float = 2.5e-6
 
     # LeRobot's base defaults to True, which makes a plain `lerobot-train` die asking for a repo_id.
@@ -139,6 +159,45 @@ class HierVLAConfig(PreTrainedConfig):
         )
         need(self.n_obs_steps == 1, f"n_obs_steps={self.n_obs_steps}: HierVLA uses one frame; set 1.")
         need(self.skill_horizon >= 1, f"skill_horizon={self.skill_horizon} must be >= 1.")
+        need(
+            self.stage != "joint" or self.skill_horizon == 1,
+            f"stage='joint' with skill_horizon={self.skill_horizon}: a joint training sample holds one frame, so "
+            "the low level would only learn k = 0 while inference runs it at k = 0..H-1. Train in two stages "
+            "(--policy.stage=skill, then --policy.stage=control with the skill cache), or use skill_horizon=1.",
+        )
+        need(
+            self.stage != "control" or self.use_skill_cache,
+            "stage='control' with use_skill_cache=false: stage 2 trains the low level at every step k of a "
+            "horizon from z of the horizon's first frame t - k, which only the skill cache provides (that "
+            "frame's images are not in the batch). Keep --policy.use_skill_cache=true.",
+        )
+        need(
+            self.state_rotation in ROTATION_MODES,
+            f"state_rotation={self.state_rotation!r}; choose one of {ROTATION_MODES}.",
+        )
+        need(
+            self.state_rotation != "axis_angle" or self.eef_pose_dims == 6,
+            f"state_rotation='axis_angle' needs eef_pose_dims=6 (xyz + axis-angle), got {self.eef_pose_dims}; "
+            "set --policy.state_rotation=none for a state without an axis-angle orientation.",
+        )
+        state_mode = self.normalization_mapping.get("STATE", NormalizationMode.IDENTITY)
+        need(
+            state_mode == NormalizationMode.IDENTITY,
+            f"normalization_mapping['STATE']={getattr(state_mode, 'value', state_mode)!r}: HierVLA normalises "
+            "the state itself (continuous rotation features, statistics fitted on the training data and saved "
+            "with the policy); a normalised axis-angle cannot be turned back into a rotation. Keep STATE at "
+            "IDENTITY.",
+        )
+        need(
+            self.scheduler_decay_steps is None or self.scheduler_decay_steps >= 1,
+            f"scheduler_decay_steps={self.scheduler_decay_steps} must be >= 1, or None to follow --steps.",
+        )
+        if (self.stage in ("skill", "joint") and not self.load_vlm_weights and self.freeze_vision_encoder
+                and self.freeze_vlm_text):
+            logging.warning(
+                "HierVLA: the VLM is built with random weights (load_vlm_weights=false) and frozen, so it "
+                "cannot learn; train it with --policy.freeze_vision_encoder=false --policy.freeze_vlm_text=false."
+            )
         if self.waypoint_query_times is None:
             self.waypoint_query_times = [max(1, self.skill_horizon // 2), self.skill_horizon]
         self.waypoint_query_times = [int(q) for q in self.waypoint_query_times]
@@ -241,8 +300,8 @@ class HierVLAConfig(PreTrainedConfig):
             grad_clip_norm=self.optimizer_grad_clip_norm,
         )
 
-    def get_scheduler_preset(self) -> CosineDecayWithWarmupSchedulerConfig:
-        return CosineDecayWithWarmupSchedulerConfig(
+    def get_scheduler_preset(self) -> "CosineScheduleFollowingSteps":
+        return CosineScheduleFollowingSteps(
             peak_lr=self.stage_lr,
             decay_lr=self.scheduler_decay_lr,
             num_warmup_steps=self.scheduler_warmup_steps,
@@ -261,3 +320,32 @@ class HierVLAConfig(PreTrainedConfig):
     @property
     def reward_delta_indices(self) -> None:
         return None
+
+
+@LRSchedulerConfig.register_subclass("hiervla_cosine")
+@dataclass
+class CosineScheduleFollowingSteps(LRSchedulerConfig):
+    """LeRobot's cosine decay with warm-up whose decay, unless set, lasts exactly the run's `--steps`.
+
+    LeRobot's own `cosine_decay_with_warmup` shrinks a schedule longer than the run but never stretches
+    a shorter one: with 30k decay steps a 60k-step run would spend its second half at the floor.
+    """
+
+    num_warmup_steps: int = 500
+    num_decay_steps: int | None = None
+    peak_lr: float = 1e-4
+    decay_lr: float = 2.5e-6
+
+    def resolved(self, num_training_steps: int) -> tuple[int, int]:
+        """(warm-up, decay) steps for a run of `num_training_steps`."""
+        if self.num_decay_steps is not None:
+            return self.num_warmup_steps, self.num_decay_steps
+        return min(self.num_warmup_steps, max(num_training_steps // 10, 1)), max(num_training_steps, 1)
+
+    def build(self, optimizer, num_training_steps: int):
+        warmup, decay = self.resolved(num_training_steps)
+        logging.info("HierVLA LR schedule: %d warm-up steps, cosine decay over %d steps (run: %d steps)",
+                     warmup, decay, num_training_steps)
+        return CosineDecayWithWarmupSchedulerConfig(
+            num_warmup_steps=warmup, num_decay_steps=decay, peak_lr=self.peak_lr, decay_lr=self.decay_lr
+        ).build(optimizer, num_training_steps)

@@ -117,6 +117,7 @@ def main(argv: list[str] | None = None) -> int:
     shutil.rmtree(eval_dir, ignore_errors=True)
     run([bin_path("lerobot-eval"), f"--policy.path={s2}", "--policy.device=cpu", "--env.type=libero",
          "--env.task=libero_spatial", "--env.task_ids=[0]", f"--env.episode_length={args.eval_episode_length}",
+         "--env.observation_height=256", "--env.observation_width=256",  # the demos' size, not LIBERO's 360
          "--eval.n_episodes=1", "--eval.batch_size=1", f"--output_dir={eval_dir}", "--seed=0"],
         logs / "eval.log", {**env, "HIERVLA_STATS_PATH": str(stats_path)})
     info = json.loads((eval_dir / "eval_info.json").read_text())

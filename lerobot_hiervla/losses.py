@@ -2,9 +2,10 @@
 
 Notation (batch of B samples, i, j, k index samples):
     z_i        skill embedding of sample i, L2-normalised, (B, d)
-    F_i        its future EEF trajectory over the skill horizon, relative to its current state, (B, H, S)
+    F_i        its future state features over the skill horizon, relative to its current ones, (B, H, F)
     d_ij       = ||z_i - z_j||²                                         (embedding distance)
-    D_ij       = mean_{h, s} (F_i[h, s] - F_j[h, s])²                    (future-trajectory distance)
+    D_ij       = mean_{h, f} ((F_i[h, f] - F_j[h, f]) / s_f)²            (future-trajectory distance)
+    s_f        RMS of feature f's displacement over one skill horizon in the training data
     w_ij       = exp(-D_ij / sigma)                     in (0, 1]        (trajectory similarity)
 
     L_SNN = 1/B sum_i  -log(  sum_{j != i} w_ij exp(-d_ij / T)  /  sum_{k != i} exp(-d_ik / T)  )
@@ -22,25 +23,24 @@ import torch.nn.functional as F
 from torch import Tensor
 
 
-def trajectory_similarity(future: Tensor, bandwidth: float, valid: Tensor | None = None) -> Tensor:
+def trajectory_similarity(future: Tensor, bandwidth: float, scale: Tensor | None = None) -> Tensor:
     """w_ij = exp(-D_ij / bandwidth) with D_ij the mean squared gap of two futures.
 
     Args:
-        future: (B, H, S) future trajectories, each relative to its own current state.
-        valid: optional (B, H) bool mask of real (non-clamped) future steps; a pair is compared over the
-            steps valid in both.
+        future: (B, H, F) future trajectories over the whole horizon, each relative to its own current
+            state. Every step counts: a future that runs past its episode's end holds the final state
+            there (the robot rests), so it compares as "not moving" rather than being left out — leaving
+            steps out would make a sample with no valid step a perfect (D = 0) neighbour of every other.
+        scale: optional (F,) typical size of a horizon's displacement per feature; gaps are measured in
+            these units, so "how different are two motions" does not depend on how far apart states lie
+            across the whole dataset.
     Returns:
-        (B, B) similarity in (0, 1].
+        (B, B) similarity in (0, 1], 1 on the diagonal.
     """
-    b = future.shape[0]
-    flat = future.reshape(b, -1, future.shape[-1])  # (B, H, S)
-    diff = (flat[:, None] - flat[None, :]).pow(2).mean(-1)  # (B, B, H)
-    if valid is None:
-        dist = diff.mean(-1)
-    else:
-        both = (valid[:, None] & valid[None, :]).to(diff.dtype)  # (B, B, H)
-        dist = (diff * both).sum(-1) / both.sum(-1).clamp_min(1.0)
-    return torch.exp(-dist / bandwidth)
+    if scale is not None:
+        future = future / scale
+    diff = (future[:, None] - future[None, :]).pow(2)  # (B, B, H, F)
+    return torch.exp(-diff.mean(dim=(-1, -2)) / bandwidth)
 
 
 def weighted_snn_loss(z: Tensor, weights: Tensor, temperature: float) -> Tensor:

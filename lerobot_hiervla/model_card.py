@@ -32,14 +32,19 @@ lerobot-train --policy.type=hiervla --policy.stage=control \\
 ### Evaluate on LIBERO
 ```bash
 lerobot-eval --policy.path={repo_id} --env.type=libero --env.task=libero_spatial \\
-  --eval.n_episodes=10 --eval.batch_size=1
+  --env.observation_height={image_h} --env.observation_width={image_w} --eval.n_episodes=10 --eval.batch_size=1
 ```
+Render the simulator at the size the policy was trained on ({image_h} x {image_w}); LeRobot's LIBERO env
+renders 360 x 360 unless told.
 The VLM runs once per skill horizon: a T-step episode makes ceil(T / {skill_horizon}) VLM calls.
 """
 
 
 def hiervla_card_section(config) -> str:
+    side = config.image_features.get(config.side_camera_key)
+    image_h, image_w = (side.shape[1], side.shape[2]) if side is not None else (256, 256)
     return CARD_SECTION.format(
+        image_h=image_h, image_w=image_w,
         skill_horizon=config.skill_horizon, query_times=config.waypoint_query_times, chunk_size=config.chunk_size,
         denoise=config.num_denoise_steps, vlm=config.vlm_model_name, layers=config.num_vlm_layers or "all",
         stage=config.stage, repo_id=config.repo_id or "<your-hub-id>",

@@ -10,7 +10,14 @@ Inference, per environment step t of an episode (all envs of a vector env step i
 so a T-step episode makes exactly ceil(T / skill_horizon) VLM calls (counters `vlm_calls`,
 `low_level_calls`, cumulative; `reset_counters()` zeroes them).
 
-Training targets (future states, EEF history) come from `StateTable`, gathered by `batch["index"]`.
+Every state the modules see — current state, EEF history, future states — is the raw
+`observation.state` mapped by `StateFeatures` (continuous rotation, normalised with statistics fitted on
+the training data and saved with the policy). Training targets (future states, EEF history) come from
+`StateTable`, gathered by `batch["index"]`; past an episode's end the robot rests at its final state.
+
+The horizon in training mirrors inference: stage 1 treats the sample frame as a horizon start t0 and
+supervises the decoder at a random step k (history ending at t0 + k); stage 2 treats the sample frame as
+t = t0 + k with random k and takes z(t0) from the skill cache.
 """
 
 from __future__ import annotations
@@ -31,10 +38,13 @@ from .high_level import HighLevel
 from .losses import masked_flow_loss, trajectory_similarity, waypoint_losses, weighted_snn_loss
 from .low_level import LowLevelPolicy
 from .skill_cache import SkillCache, load_skill_checkpoint
+from .state_features import StateFeatures
 from .telemetry import EpisodeTelemetry
 from .waypoint_decoder import WaypointDecoder
 
-NORM_EPS = 1e-8  # LeRobot's NormalizerProcessorStep epsilon: lookups must normalise exactly like it
+# Smallest displacement scale (state-feature units) in the trajectory similarity: a feature that never
+# moves over a horizon in the data (a top-down hand's rotation) must not turn jitter into "different".
+DISPLACEMENT_FLOOR = 0.05
 
 
 class HierVLAPolicy(PreTrainedPolicy):
@@ -46,28 +56,26 @@ class HierVLAPolicy(PreTrainedPolicy):
         super().__init__(config)
         config.validate_features()
         self.config = config
-        s, a = config.state_dim, config.action_dim
+        # Every module sees the state as continuous, normalised features (B, F), F = S + 3 for LIBERO.
+        self.state_features = StateFeatures(config.state_dim, config.eef_pose_dims, config.state_rotation)
+        f, a = self.state_features.dim, config.action_dim
         # The VLM's pretrained weights are needed only when nothing else provides them: a HierVLA
         # checkpoint (from_pretrained) or the stage-1 checkpoint (stage 2) already holds them.
         load_weights = config.load_vlm_weights and not _weights_from_checkpoint and config.stage != "control"
-        self.high_level = HighLevel(config, s, load_weights=load_weights)
+        self.high_level = HighLevel(config, f, load_weights=load_weights)
         self.waypoint_decoder = WaypointDecoder(
-            config.skill_dim, s, config.eef_history_length, config.waypoint_hidden_dim, config.waypoint_layers,
+            config.skill_dim, f, config.eef_history_length, config.waypoint_hidden_dim, config.waypoint_layers,
             config.skill_horizon,
         )
-        self.low_level = LowLevelPolicy(config, s, a)
-        # State statistics, to normalise looked-up states exactly as the preprocessor normalises the batch.
-        self.register_buffer("state_mean", torch.zeros(s))
-        self.register_buffer("state_std", torch.ones(s))
-        self.register_buffer("has_state_stats", torch.tensor(False))
-        if dataset_stats is not None and OBS_STATE in dataset_stats:
-            self.state_mean.copy_(torch.as_tensor(dataset_stats[OBS_STATE]["mean"], dtype=torch.float32).view(s))
-            self.state_std.copy_(torch.as_tensor(dataset_stats[OBS_STATE]["std"], dtype=torch.float32).view(s))
-            self.has_state_stats.fill_(True)
+        self.low_level = LowLevelPolicy(config, f, a)
         self._dataset_meta = dataset_meta
         self._dataset_stats = dataset_stats
         self._state_table: StateTable | None = None
+        self._displacement_scale: Tensor | None = None
         self._skill_cache: SkillCache | None = None
+        if dataset_meta is not None and not _weights_from_checkpoint and config.stage != "control":
+            # A fresh run fits the state features on its training data; checkpoints carry theirs.
+            self.state_features.fit(self.state_table().states)
         if config.stage == "control":
             if not _weights_from_checkpoint:
                 load_skill_checkpoint(self, config.skill_checkpoint)
@@ -145,8 +153,9 @@ class HierVLAPolicy(PreTrainedPolicy):
                 raise KeyError("training batches need 'index' (LeRobot datasets provide it) for future states.")
 
     # ------------------------------------------------------------------ training-time lookups
-    def normalize_state(self, raw: Tensor) -> Tensor:
-        return (raw - self.state_mean) / (self.state_std + NORM_EPS)
+    @property
+    def _device(self) -> torch.device:
+        return self.state_features.center.device
 
     def state_table(self) -> StateTable:
         if self._state_table is None:
@@ -155,16 +164,13 @@ class HierVLAPolicy(PreTrainedPolicy):
                     "HierVLA's training losses need future states of the dataset: build the policy with "
                     "dataset_meta (lerobot-train's make_policy passes it)."
                 )
-            if not bool(self.has_state_stats):
-                raise RuntimeError("HierVLA training needs dataset_stats for observation.state.")
-            self._state_table = StateTable.from_dataset_root(self._dataset_meta.root)
+            self._state_table = StateTable.from_metadata(self._dataset_meta)
         return self._state_table
 
     def _lookup(self, index: Tensor, offsets: Tensor) -> tuple[Tensor, Tensor]:
-        """Normalised states at index + offsets (clamped to the episode): (B, K, S), valid (B, K)."""
+        """State features at index + offsets (clamped to the episode): (B, K, F), in_episode (B, K)."""
         raw, valid = self.state_table().gather(index, offsets)
-        dev = self.state_mean.device
-        return self.normalize_state(raw.to(dev)), valid.to(dev)
+        return self.state_features(raw), valid.to(self._device)
 
     def _history_offsets(self, k: Tensor) -> Tensor:
         h = self.config.eef_history_length
@@ -176,65 +182,89 @@ class HierVLAPolicy(PreTrainedPolicy):
 
     def _skill(self, batch) -> Tensor:
         return self.high_level(
-            self._images(batch), batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK], batch[OBS_STATE]
+            self._images(batch), batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK],
+            self.state_features(batch[OBS_STATE]),
         )
+
+    def future_similarity(self, index: Tensor) -> Tensor:
+        """w_ij of the SNN loss for frames `index` (B,): (B, B).
+
+        Each future spans the whole skill horizon; past its episode's end the robot rests at the final
+        state (the table clamps), so a resting sample resembles other resting samples, not moving ones.
+        """
+        horizon = self.config.skill_horizon
+        future, _ = self._lookup(index, torch.arange(1, horizon + 1))  # (B, H, F)
+        current, _ = self._lookup(index, torch.zeros(1, dtype=torch.long))  # (B, 1, F)
+        if self._displacement_scale is None:  # training-only statistic of this run's data
+            self._displacement_scale = self.state_table().displacement_rms(
+                self.state_features, horizon, DISPLACEMENT_FLOOR)
+        return trajectory_similarity(future - current, self.config.traj_similarity_bandwidth,
+                                     self._displacement_scale.to(future.device))
 
     def _skill_space_losses(self, batch, z: Tensor) -> dict[str, Tensor]:
         """SNN over future-trajectory similarity + waypoint losses at a random low-level step k."""
         cfg, idx = self.config, batch["index"]
-        b, horizon = z.shape[0], cfg.skill_horizon
-        future, fut_valid = self._lookup(idx, torch.arange(1, horizon + 1))  # (B, H, S)
-        current = batch[OBS_STATE][:, None]  # (B, 1, S) normalised
-        weights = trajectory_similarity(future - current, cfg.traj_similarity_bandwidth, fut_valid)
-        k = torch.randint(0, horizon, (b,))
-        history, _ = self._lookup(idx, self._history_offsets(k))  # (B, h, S) ending at t0 + k
-        targets, _ = self._lookup(idx, torch.tensor(cfg.waypoint_query_times))  # (B, Q, S)
+        weights = self.future_similarity(idx)  # (B, B)
+        k = torch.randint(0, cfg.skill_horizon, (z.shape[0],))
+        history, _ = self._lookup(idx, self._history_offsets(k))  # (B, h, F) ending at t0 + k
+        targets, _ = self._lookup(idx, torch.tensor(cfg.waypoint_query_times))  # (B, Q, F) at t0 + q
         pred = self.waypoint_decoder(z, history, k.to(z.device), cfg.waypoint_query_times)
-        pose, grip = waypoint_losses(pred, targets, cfg.eef_pose_dims)
+        pose, grip = waypoint_losses(pred, targets, self.state_features.pose_dims)
+        off_diagonal = ~torch.eye(len(weights), dtype=torch.bool, device=weights.device)
         return {"snn_loss": weighted_snn_loss(z, weights, cfg.snn_temperature), "waypoint_pose_loss": pose,
-                "waypoint_gripper_loss": grip, "traj_similarity_mean": weights.mean()}
+                "waypoint_gripper_loss": grip,
+                "traj_similarity_mean": weights[off_diagonal].mean() if len(weights) > 1 else weights.mean()}
+
+    def control_decoder_inputs(self, batch, z: Tensor, k: Tensor) -> dict:
+        """What the waypoint decoder sees for training frame t = t0 + k: the same as select_action's."""
+        history, _ = self._lookup(batch["index"], self._history_offsets(torch.zeros_like(k)))  # (B, h, F)
+        return {"z": z, "history": history, "k": k.to(z.device), "query_times": self.config.waypoint_query_times}
 
     def _control_losses(self, batch, z: Tensor, k: Tensor) -> dict[str, Tensor]:
         """Flow loss at frame t = t0 + k, conditioned on decoder waypoints; waypoints supervised too."""
-        cfg, idx = self.config, batch["index"]
-        history, _ = self._lookup(idx, self._history_offsets(torch.zeros_like(k)))  # (B, h, S) ending at t
+        cfg = self.config
+        inputs = self.control_decoder_inputs(batch, z, k)
         q = torch.tensor(cfg.waypoint_query_times)
-        targets, _ = self._lookup(idx, q[None] - k[:, None].cpu())  # (B, Q, S) at t0 + q
-        k_dev = k.to(z.device)
-        waypoints = self.waypoint_decoder(z, history, k_dev, cfg.waypoint_query_times)
-        pose, grip = waypoint_losses(waypoints, targets, cfg.eef_pose_dims)
-        cond = self.low_level.condition(batch[cfg.wrist_camera_key], batch[OBS_STATE], k_dev, waypoints)
+        targets, _ = self._lookup(batch["index"], q[None] - k[:, None].cpu())  # (B, Q, F) at t0 + q
+        waypoints = self.waypoint_decoder(**inputs)
+        pose, grip = waypoint_losses(waypoints, targets, self.state_features.pose_dims)
+        current = inputs["history"][:, -1]  # (B, F): the state features of frame t
+        cond = self.low_level.condition(batch[cfg.wrist_camera_key], current, inputs["k"], waypoints)
         pad = batch.get("action_is_pad")
         v_pred, v_target = self.low_level.loss_terms(cond, batch[ACTION], pad)
         flow = masked_flow_loss(v_pred, v_target, pad)
         return {"flow_loss": flow, "waypoint_pose_loss": pose, "waypoint_gripper_loss": grip}
 
+    def sample_control_k(self, index: Tensor) -> Tensor:
+        """k of each stage-2 sample: uniform in 0..min(steps into its episode, H - 1). (B,) -> (B,)"""
+        into_episode = self.state_table().steps_into_episode(index)  # (B,)
+        k_max = torch.clamp(into_episode, max=self.config.skill_horizon - 1)
+        return (torch.rand(len(index)) * (k_max + 1).float()).long()
+
     def _control_skill(self, batch) -> tuple[Tensor, Tensor]:
-        """z of each sample's horizon start t0 = t - k, and k, for stage 2."""
-        b = batch[OBS_STATE].shape[0]
-        if self.config.use_skill_cache:
-            if self._skill_cache is None:
-                self._skill_cache = SkillCache.build_or_load(self, self._dataset_meta, self._dataset_stats)
-            idx = batch["index"]
-            into_episode = self.state_table().steps_into_episode(idx)  # (B,)
-            k_max = torch.clamp(into_episode, max=self.config.skill_horizon - 1)
-            k = (torch.rand(b) * (k_max + 1).float()).long()  # uniform in 0..k_max
-            return self._skill_cache.lookup(idx.cpu() - k).to(self.state_mean.device), k
-        with torch.no_grad():  # frozen high level, no cache: z of this very frame, so k = 0
-            return self._skill(batch), torch.zeros(b, dtype=torch.long)
+        """z of each sample's horizon start t0 = t - k (from the skill cache), and k, for stage 2."""
+        if self._skill_cache is None:
+            self._skill_cache = SkillCache.build_or_load(self, self._dataset_meta, self._dataset_stats)
+        idx = batch["index"]
+        k = self.sample_control_k(idx)
+        return self._skill_cache.lookup(idx.cpu() - k, self.state_table()).to(self._device), k
 
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
         if reduction != "mean":
             raise ValueError(f"HierVLA's batch-level SNN loss supports reduction='mean' only, got {reduction!r}.")
         self._check_batch(batch, training=True)
         cfg = self.config
+        if not bool(self.state_features.fitted):
+            if cfg.stage == "control":
+                raise RuntimeError("the stage-1 checkpoint has no fitted state features; retrain stage 1.")
+            self.state_features.fit(self.state_table().states)
         terms: dict[str, Tensor] = {}
         if cfg.stage == "skill":
             terms.update(self._skill_space_losses(batch, self._skill(batch)))
         elif cfg.stage == "control":
             z, k = self._control_skill(batch)
             terms.update(self._control_losses(batch, z, k))
-        else:  # joint: gradients reach the high level through z; low level at the horizon start (k = 0)
+        else:  # joint (skill_horizon = 1, so k = 0 is every step): gradients reach the high level through z
             z = self._skill(batch)
             skill = self._skill_space_losses(batch, z)
             control = self._control_losses(batch, z, torch.zeros(z.shape[0], dtype=torch.long))
@@ -252,7 +282,7 @@ class HierVLAPolicy(PreTrainedPolicy):
     # ------------------------------------------------------------------ inference
     def _vlm_context(self):
         if self.config.inference_dtype == "bfloat16":
-            return torch.autocast(device_type=self.state_mean.device.type, dtype=torch.bfloat16)
+            return torch.autocast(device_type=self._device.type, dtype=torch.bfloat16)
         return nullcontext()
 
     def _query_skill(self, batch) -> Tensor:
@@ -268,8 +298,8 @@ class HierVLAPolicy(PreTrainedPolicy):
 
     def _low_level_chunk(self, batch, k: int) -> Tensor:
         """One low-level call at step k of the horizon. Returns (B, chunk, A) normalised actions."""
-        state = batch[OBS_STATE]
-        history = torch.stack(list(self._history), dim=1)  # (B, h, S), oldest first
+        history = torch.stack(list(self._history), dim=1)  # (B, h, F) state features, oldest first
+        state = history[:, -1]  # (B, F): the current step's
         k_t = torch.full((state.shape[0],), k, dtype=torch.long, device=state.device)
         waypoints = self.waypoint_decoder(self._z, history, k_t, self.config.waypoint_query_times)
         cond = self.low_level.condition(batch[self.config.wrist_camera_key], state, k_t, waypoints)
@@ -277,8 +307,10 @@ class HierVLAPolicy(PreTrainedPolicy):
         self.low_level_calls += 1
         return chunk
 
-    def _record_state(self, state: Tensor) -> None:
-        """Append the current state to the EEF history; at an episode start the past is the present."""
+    def _record_state(self, raw_state: Tensor) -> None:
+        """Append the current state's features to the EEF history; at an episode start the past is the
+        present (as training clamps the history to the episode's first frame)."""
+        state = self.state_features(raw_state)  # (B, F)
         if self._history and self._history[-1].shape[0] != state.shape[0]:
             raise ValueError("batch size changed within an episode; call policy.reset() between episodes.")
         if not self._history:

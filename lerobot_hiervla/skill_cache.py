@@ -19,17 +19,17 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-from lerobot.utils.constants import OBS_STATE
 
 # Fields of HierVLAConfig that change the high level's output, hence must match the stage-1 checkpoint.
 HIGH_LEVEL_FIELDS = (
     "vlm_model_name", "num_vlm_layers", "vlm_image_size", "skill_dim", "skill_encoder_dim",
-    "skill_encoder_heads", "side_camera_key", "wrist_camera_key", "tokenizer_max_length",
+    "skill_encoder_heads", "side_camera_key", "wrist_camera_key", "tokenizer_max_length", "state_rotation",
 )
 # Fields that fix the waypoint decoder's shape and meaning.
 DECODER_FIELDS = ("skill_horizon", "waypoint_query_times", "eef_history_length", "waypoint_hidden_dim",
                   "waypoint_layers", "eef_pose_dims")
-SKILL_PREFIXES = ("high_level.", "waypoint_decoder.")
+# The state features (fitted on stage 1's data) travel with the high level: z and the decoder depend on them.
+SKILL_PREFIXES = ("high_level.", "waypoint_decoder.", "state_features.")
 
 
 def resolve_checkpoint(path_or_repo: str) -> Path:
@@ -78,14 +78,6 @@ def load_skill_checkpoint(policy, path_or_repo: str) -> None:
         module = getattr(policy, prefix.rstrip("."))
         sub = {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)}
         module.load_state_dict(sub, strict=True)  # raises on any missing / unexpected / mis-shaped key
-    mean, std = state.get("state_mean"), state.get("state_std")
-    if mean is not None and bool(policy.has_state_stats) and not (
-        torch.allclose(mean, policy.state_mean, atol=1e-4) and torch.allclose(std, policy.state_std, atol=1e-4)
-    ):
-        logging.warning(
-            "stage-2 dataset's observation.state statistics differ from stage 1's: the frozen high level "
-            "sees differently normalised states than it was trained on."
-        )
     policy.skill_checkpoint_folder = folder
 
 
@@ -106,7 +98,9 @@ def cache_key(policy, dataset_root: Path) -> str:
     if folder is not None:
         _file_digest(Path(folder) / "model.safetensors", h)
     else:  # no checkpoint file (tests, joint-trained weights): hash the high level's tensors themselves
-        for k, v in sorted(policy.high_level.state_dict().items()):
+        tensors = {f"high_level.{k}": v for k, v in policy.high_level.state_dict().items()}
+        tensors.update({f"state_features.{k}": v for k, v in policy.state_features.state_dict().items()})
+        for k, v in sorted(tensors.items()):
             h.update(k.encode())
             h.update(v.detach().cpu().contiguous().numpy().tobytes())
     for meta in sorted(Path(dataset_root).glob("meta/**/*")):
@@ -123,18 +117,16 @@ def default_cache_dir() -> Path:
 
 
 class SkillCache:
-    """z of every dataset frame, row r = global frame index `first_index + r`. (N, d) float32."""
+    """z of every frame of the state table, row r = the table's row r. (N, d) float32, `index` (N,)."""
 
-    def __init__(self, z: Tensor, first_index: int, path: Path | None = None):
+    def __init__(self, z: Tensor, index: Tensor, path: Path | None = None):
         self.z = z
-        self.first_index = first_index
+        self.index = index
         self.path = path
 
-    def lookup(self, index: Tensor) -> Tensor:
-        rows = index.long().cpu() - self.first_index
-        if rows.min() < 0 or rows.max() >= self.z.shape[0]:
-            raise IndexError("frame index outside the skill cache; the cache belongs to another dataset.")
-        return self.z[rows]
+    def lookup(self, index: Tensor, table) -> Tensor:
+        """z of the given global frame indices (B,) -> (B, d), rows resolved through the state table."""
+        return self.z[table.rows(index)]
 
     @classmethod
     def build_or_load(cls, policy, dataset_meta, dataset_stats) -> "SkillCache":
@@ -149,29 +141,30 @@ class SkillCache:
         table = policy.state_table()
         if path.is_file():
             data = load_file(str(path))
-            if data["z"].shape[0] == len(table):
+            if "index" in data and torch.equal(data["index"], table.index):
                 logging.info("HierVLA skill cache hit: %s", path)
-                return cls(data["z"], int(data["first_index"]), path)
-            logging.warning("skill cache %s has %d rows, dataset %d: rebuilding", path, data["z"].shape[0], len(table))
-        z = compute_all_skills(policy, dataset_meta, dataset_stats, len(table), table.first_index)
+                return cls(data["z"], data["index"], path)
+            logging.warning("skill cache %s covers other frames than this run's dataset: rebuilding", path)
+        z = compute_all_skills(policy, dataset_meta, dataset_stats, table)
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(".tmp")
-        save_file({"z": z, "first_index": torch.tensor(table.first_index)}, str(tmp), metadata={"key": key})
+        save_file({"z": z, "index": table.index.clone()}, str(tmp), metadata={"key": key})
         os.replace(tmp, path)  # atomic: an interrupted build never leaves a half cache behind
         logging.info("HierVLA skill cache written: %s (%d frames)", path, z.shape[0])
-        return cls(z, table.first_index, path)
+        return cls(z, table.index, path)
 
 
 @torch.no_grad()
-def compute_all_skills(policy, dataset_meta, dataset_stats, n_frames: int, first_index: int) -> Tensor:
-    """One pass of the frozen high level over every frame, through the policy's own preprocessor."""
+def compute_all_skills(policy, dataset_meta, dataset_stats, table) -> Tensor:
+    """One pass of the frozen high level over every frame the state table holds, through the policy's
+    own preprocessor. Returns (N, d), row r = the table's row r."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
-    from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
 
     from .processor_hiervla import make_hiervla_pre_post_processors
 
     cfg = policy.config
-    dataset = LeRobotDataset(dataset_meta.repo_id, root=dataset_meta.root)
+    n_frames = len(table)
+    dataset = LeRobotDataset(dataset_meta.repo_id, root=dataset_meta.root, episodes=table.episodes)
     preprocessor, _ = make_hiervla_pre_post_processors(cfg, dataset_stats)
     loader = torch.utils.data.DataLoader(
         dataset, batch_size=cfg.skill_cache_batch_size, shuffle=False, num_workers=min(2, os.cpu_count() or 1)
@@ -182,11 +175,8 @@ def compute_all_skills(policy, dataset_meta, dataset_stats, n_frames: int, first
     logging.info("HierVLA: computing the frozen high level's z for %d frames (once)", n_frames)
     for raw in loader:
         batch = preprocessor(raw)
-        z = policy.high_level(
-            [batch[cfg.side_camera_key], batch[cfg.wrist_camera_key]],
-            batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK], batch[OBS_STATE],
-        )
-        z_all[batch["index"].long().cpu() - first_index] = z.float().cpu()
+        z = policy._skill(batch)
+        z_all[table.rows(batch["index"])] = z.float().cpu()
     policy.high_level.train(was_training)
     if torch.isnan(z_all).any():
         raise RuntimeError("skill cache: some dataset frames were not visited; is the dataset complete?")

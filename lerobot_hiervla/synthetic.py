@@ -29,13 +29,16 @@ def libero_features(image_size: int, use_videos: bool) -> dict:
 
 def make_synthetic_libero_dataset(root: str | Path, repo_id: str = "local/hiervla_synthetic",
                                   episodes: int = 4, frames: int = 30, image_size: int = 64,
-                                  use_videos: bool = False, seed: int = 0):
-    """Write and return a finalised `LeRobotDataset` (fps 20) at `root` (must not exist)."""
+                                  use_videos: bool = False, seed: int = 0, data_files_size_in_mb: float | None = None):
+    """Write and return a finalised `LeRobotDataset` (fps 20) at `root` (must not exist).
+
+    A tiny `data_files_size_in_mb` (1e-6) writes every episode to its own parquet file (as a hub dataset whose
+    episodes are downloaded one by one)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     rng = np.random.default_rng(seed)
     ds = LeRobotDataset.create(repo_id, fps=20, features=libero_features(image_size, use_videos),
-                               root=root, use_videos=use_videos)
+                               root=root, use_videos=use_videos, data_files_size_in_mb=data_files_size_in_mb)
     for ep in range(episodes):
         goal = rng.uniform(-0.2, 0.2, size=3).astype(np.float32)
         pos = np.array([0.0, 0.0, 1.0], np.float32)

@@ -44,9 +44,12 @@ def test_train_both_stages_then_eval_on_libero(tiny_vlm, tiny_dataset, tmp_path)
     assert "flow_loss:" in log2
     assert json.loads((s2 / "config.json").read_text())["stage"] == "control"
     stats = tmp_path / "stats.json"
-    log3 = run([BIN / "lerobot-eval", f"--policy.path={s2}", "--policy.device=cpu", "--env.type=libero",
-                "--env.task=libero_spatial", "--env.task_ids=[0]", "--env.episode_length=10",
-                "--eval.n_episodes=1", "--eval.batch_size=1", f"--output_dir={tmp_path / 'eval'}"],
+    from lerobot_hiervla import CONFIGS_DIR
+
+    # The shipped eval config (renders at the data's 256 x 256), with the README's kind of overrides.
+    log3 = run([BIN / "lerobot-eval", f"--config_path={CONFIGS_DIR / 'hiervla_libero_eval.json'}",
+                f"--policy.path={s2}", "--policy.device=cpu", "--env.task_ids=[0]", "--env.episode_length=10",
+                "--eval.n_episodes=1", f"--output_dir={tmp_path / 'eval'}"],
                env={"HIERVLA_STATS_PATH": str(stats)})
     info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
     assert info["overall"]["n_episodes"] == 1 and "pc_success" in info["overall"], log3[-2000:]

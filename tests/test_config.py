@@ -44,7 +44,7 @@ def test_defaults_follow_the_paper():
 
 def test_stage_presets():
     assert HierVLAConfig(stage="skill").get_optimizer_preset().lr == HierVLAConfig().skill_stage_lr
-    joint = HierVLAConfig(stage="joint")
+    joint = HierVLAConfig(stage="joint", skill_horizon=1)
     assert joint.get_optimizer_preset().lr == joint.joint_stage_lr
     assert HierVLAConfig(optimizer_lr=3e-4).get_scheduler_preset().peak_lr == 3e-4
 

@@ -48,12 +48,13 @@ def test_trajectory_similarity_values():
     torch.testing.assert_close(w, w.T)
 
 
-def test_trajectory_similarity_ignores_clamped_steps():
-    a = torch.zeros(2, 4, 1)
-    a[1, 2:] = 5.0  # differs only where the valid mask says the future was clamped
-    valid = torch.tensor([[True, True, False, False], [True, True, False, False]])
-    w = trajectory_similarity(a, 1.0, valid)
-    torch.testing.assert_close(w[0, 1], torch.tensor(1.0))
+def test_trajectory_similarity_counts_every_step_in_displacement_units():
+    a = torch.zeros(2, 4, 2)
+    a[1, 2:, 0] = 1.0  # differs only over the last two steps (e.g. one future rests past its episode end)
+    w = trajectory_similarity(a, 1.0)
+    torch.testing.assert_close(w[0, 1], torch.exp(torch.tensor(-(2 * 1.0) / 8)))  # mean over 4 steps x 2 dims
+    scaled = trajectory_similarity(a, 1.0, scale=torch.tensor([0.5, 1.0]))  # gap of 1 = 2 displacement units
+    torch.testing.assert_close(scaled[0, 1], torch.exp(torch.tensor(-(2 * 4.0) / 8)))
 
 
 def test_snn_gradient_pulls_similar_futures_together():

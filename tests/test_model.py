@@ -12,7 +12,7 @@ FRAMES = [0, 3, 17, 29, 30, 44, 61, 77, 90, 95, 110, 119]
 
 
 def test_future_state_lookup_equals_dataset_rows(tiny_dataset):
-    table = StateTable.from_dataset_root(tiny_dataset.root)
+    table = StateTable.from_metadata(tiny_dataset.meta)
     assert len(table) == tiny_dataset.num_frames
     index = torch.tensor(FRAMES)
     offsets = torch.tensor([-4, -1, 0, 1, 5, 10, 40])
@@ -32,17 +32,19 @@ def test_waypoint_targets_and_shapes(tiny_vlm, tiny_dataset):
     policy = make_tiny_policy(cfg, tiny_dataset)
     batch = train_batch(cfg, tiny_dataset, FRAMES[:4])
     targets, _ = policy._lookup(batch["index"], torch.tensor(cfg.waypoint_query_times))
-    assert targets.shape == (4, len(cfg.waypoint_query_times), 8)
-    # Target = the dataset's own state at t + q, normalised exactly like the preprocessor normalises.
+    assert targets.shape == (4, len(cfg.waypoint_query_times), 11)  # xyz + rot6d + 2 gripper
+    # Target = the state features of the dataset's own state at t + q (as select_action computes them
+    # from the preprocessed batch, which leaves the state raw).
     q = cfg.waypoint_query_times[-1]
     for b, i in enumerate(FRAMES[:4]):
         raw = torch.utils.data.default_collate([tiny_dataset[min(i + q, 29)]])
-        expected = preprocess(cfg, tiny_dataset, raw)["observation.state"][0]
+        torch.testing.assert_close(raw["observation.state"], preprocess(cfg, tiny_dataset, raw)["observation.state"])
+        expected = policy.state_features(raw["observation.state"])[0]
         torch.testing.assert_close(targets[b, -1], expected, rtol=1e-5, atol=1e-5)
     z = torch.nn.functional.normalize(torch.randn(4, cfg.skill_dim), dim=-1)
-    history = torch.randn(4, cfg.eef_history_length, 8)
+    history = torch.randn(4, cfg.eef_history_length, 11)
     out = policy.waypoint_decoder(z, history, torch.tensor([0, 1, 2, 3]), cfg.waypoint_query_times)
-    assert out.shape == (4, len(cfg.waypoint_query_times), 8)
+    assert out.shape == (4, len(cfg.waypoint_query_times), 11)
 
 
 def test_different_instruction_changes_z(tiny_vlm, tiny_dataset):
@@ -103,7 +105,7 @@ def test_skill_stage_logs_every_component_as_float(tiny_vlm, tiny_dataset):
 
 
 def test_joint_stage_trains_high_and_low_level(tiny_vlm, tiny_dataset):
-    cfg = tiny_config(tiny_vlm, stage="joint")
+    cfg = tiny_config(tiny_vlm, stage="joint", skill_horizon=1)
     policy = make_tiny_policy(cfg, tiny_dataset)
     loss, logs = policy.forward(train_batch(cfg, tiny_dataset, FRAMES))
     assert {"snn_loss", "flow_loss", "waypoint_pose_loss"} <= set(logs)
@@ -145,7 +147,7 @@ def test_skill_cache_equals_direct_high_level_and_is_reused(tiny_vlm, tiny_datas
     batch = preprocess(cfg, tiny_dataset, torch.utils.data.default_collate([tiny_dataset[i] for i in FRAMES]))
     with torch.no_grad():
         direct = policy._skill(batch)
-    torch.testing.assert_close(cache.lookup(torch.tensor(FRAMES)), direct, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(cache.lookup(torch.tensor(FRAMES), policy.state_table()), direct, rtol=1e-4, atol=1e-5)
     files = list(tmp_path.glob("*.safetensors"))
     assert len(files) == 1
     # A second run with the same checkpoint + dataset + settings hits the cache ...
@@ -169,15 +171,6 @@ def test_skill_cache_equals_direct_high_level_and_is_reused(tiny_vlm, tiny_datas
                                          skill_cache_dir=str(tmp_path)), tiny_dataset)
     assert cache_key(other, tiny_dataset.root) != files[0].stem
     assert cache_key(again, tiny_dataset.root) == files[0].stem
-
-
-def test_control_stage_without_cache_runs_the_frozen_vlm(tiny_vlm, tiny_dataset, stage1_checkpoint):
-    cfg = tiny_config(tiny_vlm, stage="control", skill_checkpoint=str(stage1_checkpoint), use_skill_cache=False)
-    policy = make_tiny_policy(cfg, tiny_dataset)
-    calls = []
-    policy.high_level.vlm.text_model.register_forward_hook(lambda *a: calls.append(1))
-    loss, logs = policy.forward(train_batch(cfg, tiny_dataset, FRAMES[:4]))
-    assert len(calls) == 1 and math.isfinite(logs["flow_loss"])
 
 
 def _obs(cfg, tiny_dataset, frames):

@@ -12,8 +12,9 @@ from lerobot_hiervla.vlm_factory import build_smolvlm2_500m_config_folder
 @pytest.mark.slow
 def test_smolvlm2_500m_architecture_trains_and_acts(tiny_dataset, tmp_path):
     folder = build_smolvlm2_500m_config_folder(tmp_path / "smolvlm2_500m")
+    # joint needs skill_horizon=1 (one frame per sample); it trains every module at once at real size.
     cfg = HierVLAConfig(vlm_model_name=str(folder), load_vlm_weights=False, device="cpu", stage="joint",
-                        tokenizer_max_length=24)
+                        skill_horizon=1, tokenizer_max_length=24)
     policy = make_tiny_policy(cfg, tiny_dataset)
     hl = policy.high_level
     assert hl.image_size == 512 and hl.tokens_per_image == 64  # 512 px / 16 patch / scale 4 -> 8 x 8

@@ -12,7 +12,7 @@ What is measured, all with the policy's own pre/post-processors (`make_hiervla_p
     Euler steps) and its own VLM query (`_query_skill`: VLM + skill encoder), each timed alone;
   * stage 2 (`stage="control"`, high level frozen from a stage-1 checkpoint saved here) on a synthetic
     LeRobot dataset written here: the first pass building the skill cache, a cache hit, training with the
-    cache, and (fast-path baseline) training with `use_skill_cache=False` (frozen VLM on every batch).
+    cache, and (fast-path baseline) training with the frozen VLM run on every batch instead of the cache.
 """
 
 from __future__ import annotations
@@ -107,6 +107,11 @@ def _stage2_data(work: Path, n_frames: int, image_size: int, batch_size: int, ch
     return ds, batches
 
 
+@torch.no_grad()
+def _frozen_skill(policy, batch):
+    return policy._skill(batch)
+
+
 def bench_stage2(vlm_folder, features, plan: dict, tiny: bool, work: Path, log: Callable) -> dict:
     """Stage-1 checkpoint -> stage-2 policy with the skill cache -> training throughput with/without it."""
     from lerobot_hiervla.skill_cache import SkillCache
@@ -142,7 +147,9 @@ def bench_stage2(vlm_folder, features, plan: dict, tiny: bool, work: Path, log: 
     cached = train_loop(policy, pre, batches, plan["train_iters"], plan["train_warmup"])
     log(f"  hiervla stage 2 (skill cache): {cached['samples_per_s']:.2f} samples/s; cache first pass "
         f"{first_s:.1f}s for {len(ds)} frames, hit {out['cache_hit_s']*1e3:.0f} ms")
-    policy.config.use_skill_cache = False  # the fast path's baseline: frozen VLM on every batch
+    # The fast path's baseline: the frozen high level run on every batch (what stage 2 would cost without
+    # the cache, which it requires), swapped in for the cache lookup on this instance only.
+    policy._control_skill = lambda batch: (_frozen_skill(policy, batch), policy.sample_control_k(batch["index"]))
     nocache = train_loop(policy, pre, batches, plan.get("nocache_iters", 1), plan.get("nocache_warmup", 0))
     log(f"  hiervla stage 2 (no cache, VLM per batch): {nocache['samples_per_s']:.3f} samples/s")
     del policy, pre

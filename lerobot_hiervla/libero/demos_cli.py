@@ -1,7 +1,7 @@
 """`hiervla-demos`: scripted-expert LIBERO demonstrations written as a LeRobot v3.0 dataset.
 
     hiervla-demos --suite libero_spatial --task-ids 0 3 7 --episodes-per-task 10 --out DIR \
-        [--repo-id local/NAME] [--init-state-offset K] [--workers W] [--seed S] [--max-attempts A]
+        [--repo-id local/NAME] [--init-state-offset K] [--image-size N] [--workers W] [--seed S] [--max-attempts A]
 
 Episode k of a task starts from LIBERO init state `offset + k`; when the expert fails there
 `max_attempts` times (each with a new seed) the init state is reported as failed and the next unused
@@ -48,13 +48,13 @@ def close_cached_envs() -> None:
     _ENV_CACHE.clear()
 
 
-def _task_env(suite: str, task_id: int):
+def _task_env(suite: str, task_id: int, image_size: int):
     from lerobot_hiervla.libero.recorder import TaskEnv
 
-    key = (suite, task_id)
+    key = (suite, task_id, image_size)
     if key not in _ENV_CACHE:
         close_cached_envs()  # one simulator per process: memory, and EGL contexts
-        _ENV_CACHE[key] = TaskEnv(suite, task_id, cameras=True)
+        _ENV_CACHE[key] = TaskEnv(suite, task_id, cameras=True, image_size=image_size)
         # Registered after the renderer exists, so it runs before EGL's own exit hooks (atexit is LIFO):
         # a renderer freed after EGL is gone prints EGLError tracebacks at interpreter exit.
         atexit.register(close_cached_envs)
@@ -64,11 +64,11 @@ def _task_env(suite: str, task_id: int):
 def produce_episode(job: dict) -> dict:
     """Try the expert on one init state up to `max_attempts` times; stage a success as .npz.
 
-    job: suite, task_id, init_state_index, seed, max_attempts, staging (folder).
+    job: suite, task_id, init_state_index, seed, max_attempts, image_size, staging (folder).
     Returns the job plus success, attempts, seed (of the successful attempt), length, sim_steps,
     sim_seconds, path (staged arrays) and reasons (of failed attempts).
     """
-    tenv = _task_env(job["suite"], job["task_id"])
+    tenv = _task_env(job["suite"], job["task_id"], job.get("image_size", 256))
     from lerobot_hiervla.libero.recorder import rollout
 
     out = dict(job, success=False, attempts=0, sim_steps=0, sim_seconds=0.0, reasons=[], task=tenv.description)
@@ -109,7 +109,7 @@ class _DeferSigint:
 
 def generate_demos(suite: str, task_ids, episodes_per_task: int, out, repo_id: str | None = None,
                    init_state_offset: int = 0, workers: int = 1, seed: int = 0, max_attempts: int = 3,
-                   progress: bool = True) -> dict:
+                   progress: bool = True, image_size: int = 256) -> dict:
     """Generate `episodes_per_task` successful expert episodes for each task into the dataset `out`.
 
     Returns a summary dict: saved (new this run), total_episodes, per_task {task_id: {...}},
@@ -123,13 +123,15 @@ def generate_demos(suite: str, task_ids, episodes_per_task: int, out, repo_id: s
     bad = [t for t in task_ids if not 0 <= t < N_TASKS[suite]]
     if bad:
         raise ValueError(f"task ids {bad} not in {suite}; valid: 0..{N_TASKS[suite] - 1}")
+    if image_size < 32 or image_size % 8:
+        raise ValueError(f"image_size={image_size}: use a multiple of 8, >= 32 (LIBERO's public data: 256)")
     if episodes_per_task < 1 or init_state_offset < 0 or workers < 1:
         raise ValueError("episodes_per_task and workers must be >= 1, init_state_offset >= 0")
     if init_state_offset + episodes_per_task > N_INIT_STATES:
         raise ValueError(f"offset {init_state_offset} + {episodes_per_task} episodes exceeds the "
                          f"{N_INIT_STATES} init states of a LIBERO task")
     out = Path(out)
-    writer = DemoWriter(out, repo_id or f"local/{out.name}")
+    writer = DemoWriter(out, repo_id or f"local/{out.name}", image_size=image_size)
     done, failed = writer.done_keys(), writer.failed_keys()
     out.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.staging_", dir=out.parent))
@@ -147,7 +149,7 @@ def generate_demos(suite: str, task_ids, episodes_per_task: int, out, repo_id: s
             return None
         need[t] -= 1  # reserved; given back when the job fails
         return dict(suite=suite, task_id=t, init_state_index=candidates[t].pop(0), seed=seed,
-                    max_attempts=max_attempts, staging=str(staging))
+                    max_attempts=max_attempts, image_size=image_size, staging=str(staging))
 
     queue = []
     for t in task_ids:
@@ -241,6 +243,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--repo-id", default=None, help="dataset repo id (default local/<out folder name>)")
     p.add_argument("--init-state-offset", type=int, default=0,
                    help="skip the first K init states (keep them for evaluation)")
+    p.add_argument("--image-size", type=int, default=256,
+                   help="square size of both cameras (default 256, the public schema; 128 = LIBERO's original)")
     p.add_argument("--workers", type=int, default=1, help="simulator processes in parallel")
     p.add_argument("--seed", type=int, default=0, help="expert seed (speed, offsets, pauses)")
     p.add_argument("--max-attempts", type=int, default=3, help="expert tries per init state")
@@ -256,7 +260,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         s = generate_demos(args.suite, args.task_ids, args.episodes_per_task, args.out, args.repo_id,
                            args.init_state_offset, args.workers, args.seed, args.max_attempts,
-                           progress=not args.no_progress)
+                           progress=not args.no_progress, image_size=args.image_size)
     except KeyboardInterrupt:
         print("\ninterrupted: saved episodes are kept; rerun the same command to resume", file=sys.stderr)
         return 130

@@ -31,13 +31,18 @@ META_FILE = "hiervla_demos.json"
 # The public HuggingFaceVLA/libero feature spec (meta/info.json), less LeRobot's default columns.
 # Its names for state/action are the single labels "state" / "actions" (inherited from the
 # physical-intelligence/libero conversion); keeping them makes `features` compare equal.
-_VIDEO = {"dtype": "video", "shape": (IMAGE_SIZE, IMAGE_SIZE, 3), "names": ["height", "width", "channel"]}
-LIBERO_FEATURES = {
-    "observation.images.image": dict(_VIDEO),
-    "observation.images.image2": dict(_VIDEO),
-    "observation.state": {"dtype": "float32", "shape": (8,), "names": ["state"]},
-    "action": {"dtype": "float32", "shape": (7,), "names": ["actions"]},
-}
+def libero_features(image_size: int = IMAGE_SIZE) -> dict:
+    """The feature spec at a given square camera size (256 = the public dataset's)."""
+    video = {"dtype": "video", "shape": (image_size, image_size, 3), "names": ["height", "width", "channel"]}
+    return {
+        "observation.images.image": dict(video),
+        "observation.images.image2": dict(video),
+        "observation.state": {"dtype": "float32", "shape": (8,), "names": ["state"]},
+        "action": {"dtype": "float32", "shape": (7,), "names": ["actions"]},
+    }
+
+
+LIBERO_FEATURES = libero_features(IMAGE_SIZE)
 
 
 # ----------------------------------------------------------------------------- libero set-up
@@ -198,8 +203,9 @@ class DemoWriter:
     'pending' entry written before saving lets a resumed run tell whether the last save completed.
     """
 
-    def __init__(self, root: str | Path, repo_id: str = "local/hiervla_demos"):
+    def __init__(self, root: str | Path, repo_id: str = "local/hiervla_demos", image_size: int = IMAGE_SIZE):
         self.root, self.repo_id = Path(root), repo_id
+        self.features = libero_features(image_size)
         self.meta_path = self.root / "meta" / META_FILE
         self.ds = None
         self.meta = {"episodes": [], "failures": [], "pending": None}
@@ -221,11 +227,14 @@ class DemoWriter:
             self._check_features(info.features)
             self._write_meta()
 
-    @staticmethod
-    def _check_features(features: dict) -> None:
-        for k, spec in LIBERO_FEATURES.items():
+    def _check_features(self, features: dict) -> None:
+        for k, spec in self.features.items():
             if k not in features or tuple(features[k]["shape"]) != tuple(spec["shape"]):
-                raise RuntimeError(f"existing dataset's feature {k} does not match the LIBERO schema")
+                got = tuple(features[k]["shape"]) if k in features else None
+                raise RuntimeError(
+                    f"{self.root}: existing dataset's feature {k} has shape {got}, this run records "
+                    f"{tuple(spec['shape'])}; resume with the same --image-size or choose another --out."
+                )
 
     def done_keys(self) -> set[tuple]:
         return {(e["suite"], e["task_id"], e["init_state_index"]) for e in self.meta["episodes"]}
@@ -242,7 +251,7 @@ class DemoWriter:
             raise RuntimeError(f"{self.root} exists and is not a LeRobot dataset; choose another --out")
         if self.root.exists():
             self.root.rmdir()  # LeRobotDataset.create wants to make the folder itself
-        return LeRobotDataset.create(self.repo_id, fps=FPS, root=self.root, features=LIBERO_FEATURES,
+        return LeRobotDataset.create(self.repo_id, fps=FPS, root=self.root, features=self.features,
                                      robot_type="panda", use_videos=True)
 
     def add(self, ep_arrays: dict, task: str, info: dict) -> int:
@@ -254,7 +263,7 @@ class DemoWriter:
         self._write_meta()
         T = len(ep_arrays["action"])
         for t in range(T):
-            ds.add_frame({k: ep_arrays[k][t] for k in LIBERO_FEATURES} | {"task": task})
+            ds.add_frame({k: ep_arrays[k][t] for k in self.features} | {"task": task})
         ds.save_episode()
         ds.finalize()
         self.meta["episodes"].append(entry)
