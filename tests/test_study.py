@@ -35,7 +35,7 @@ def ledger(workdir: Path) -> list[dict]:
 
 
 def first_checkpoint(run: Path) -> bool:
-    return any(run.glob("train/checkpoints/[0-9]*/training_state/training_step.json"))
+    return (run / "train" / "checkpoints" / "last").is_symlink()  # moved once a checkpoint is complete
 
 
 @pytest.fixture(scope="module")
@@ -51,8 +51,8 @@ def killed_then_resumed(tmp_path_factory):
     proc.send_signal(signal.SIGKILL)
     first_out = proc.communicate()[0].decode()
     assert alive, f"the study ended before ACT's first checkpoint:\n{first_out[-3000:]}"
-    killed_at = max(json.loads(p.read_text())["step"]
-                    for p in (wd / "runs" / "act").glob("train/checkpoints/[0-9]*/training_state/training_step.json"))
+    last = wd / "runs" / "act" / "train" / "checkpoints" / "last" / "training_state" / "training_step.json"
+    killed_at = json.loads(last.read_text())["step"]
     second = study(wd, results)
     assert second.returncode == 0, (second.stdout + second.stderr)[-4000:]
     return wd, results, killed_at, second

@@ -167,7 +167,8 @@ CHANGES = {
         ("--policy.vlm_model_name=<workdir>/vlm --policy.load_vlm_weights=true",
          "the same small random-init VLM folder as HierVLA, same starting weights"),
         ("--policy.train_expert_only=false --policy.freeze_vision_encoder=false",
-         "SmolVLA freezes the whole VLM by default (pretrained features); a random VLM must be trained"),
+         "SmolVLA freezes the whole VLM by default (pretrained features); a random VLM must be trained "
+         "(LeRobot still freezes the LM head, the final norm and the last LM layer, which the expert never reads)"),
         ("--policy.num_vlm_layers=<all layers of the small VLM>", "the small VLM has fewer than the default 16"),
         ("--policy.resize_imgs_with_padding=[S,S] (S = the VLM's image size)", "the default 512 is SigLIP-500M's size"),
         (f"--policy.tokenizer_max_length={TOKENS}", "the byte-level tokenizer spends one token per character"),

@@ -34,23 +34,32 @@ LOG_FREQ = 25
 
 
 def checkpoints(out: Path) -> dict[int, Path]:
-    """{step: pretrained_model folder} of the finished checkpoints of a lerobot-train output dir."""
+    """{step: pretrained_model folder} of the complete checkpoints of a lerobot-train output dir.
+
+    lerobot-train moves `checkpoints/last` only after a checkpoint is fully written, so a folder newer
+    than its target may be a save cut short by a kill: only steps up to `last` count.
+    """
+    last = out / "checkpoints" / "last"
+    if not last.is_symlink() and not last.is_dir():
+        return {}
+    newest = _step(last.resolve())
     found = {}
     for d in (out / "checkpoints").glob("[0-9]*"):
-        model = d / "pretrained_model"
-        state = d / "training_state" / "training_step.json"
-        if (model / "config.json").is_file() and state.is_file():
-            found[json.loads(state.read_text())["step"]] = model
+        step = _step(d)
+        if step is not None and newest is not None and step <= newest and (d / "pretrained_model").is_dir():
+            found[step] = d / "pretrained_model"
     return dict(sorted(found.items()))
 
 
+def _step(d: Path) -> int | None:
+    state = d / "training_state" / "training_step.json"
+    return json.loads(state.read_text())["step"] if state.is_file() else None
+
+
 def last_checkpoint(out: Path) -> Path | None:
-    """The newest complete checkpoint (`checkpoints/last` unless a kill came between a save and the link)."""
+    """`checkpoints/last/pretrained_model` once a checkpoint is complete."""
     last = out / "checkpoints" / "last" / "pretrained_model"
-    done = checkpoints(out)
-    if (last / "train_config.json").is_file() and last.resolve() == done.get(max(done, default=-1), Path()).resolve():
-        return last
-    return done[max(done)] if done else None
+    return last if checkpoints(out) and (last / "train_config.json").is_file() else None
 
 
 def step_seconds(log: Path) -> float | None:
