@@ -8,7 +8,9 @@ Inference, per environment step t of an episode (all envs of a vector env step i
     queue empty: waypoints = decoder(z, recent states, k) -> low-level chunk, keep n_action_steps actions
     pop one action
 so a T-step episode makes exactly ceil(T / skill_horizon) VLM calls (counters `vlm_calls`,
-`low_level_calls`, cumulative; `reset_counters()` zeroes them).
+`low_level_calls`, cumulative; `reset_counters()` zeroes them). The episode state (step, z, queue, history)
+is kept per thread, so `lerobot-eval --env.max_parallel_tasks=N` (tasks in threads sharing this object)
+gives every task its own.
 
 Every state the modules see — current state, EEF history, future states — is the raw
 `observation.state` mapped by `StateFeatures` (continuous rotation, normalised with statistics fitted on
@@ -22,8 +24,11 @@ t = t0 + k with random k and takes z(t0) from the skill cache.
 
 from __future__ import annotations
 
+import atexit
+import threading
 import time
-from collections import deque
+import weakref
+import zlib
 from contextlib import nullcontext
 
 import torch
@@ -39,7 +44,7 @@ from .losses import masked_flow_loss, trajectory_similarity, waypoint_losses, we
 from .low_level import LowLevelPolicy
 from .skill_cache import SkillCache, load_skill_checkpoint
 from .state_features import StateFeatures
-from .telemetry import EpisodeTelemetry
+from .telemetry import EpisodeState, EpisodeTelemetry
 from .waypoint_decoder import WaypointDecoder
 
 # Smallest displacement scale (state-feature units) in the trajectory similarity: a feature that never
@@ -82,8 +87,18 @@ class HierVLAPolicy(PreTrainedPolicy):
             self.high_level.freeze_all()
         self._compiled_denoiser = None
         self.telemetry = EpisodeTelemetry()
+        self._episodes: dict[int, EpisodeState] = {}  # thread id -> that thread's episode
+        self._counter_lock = threading.Lock()
         self.reset_counters()
-        self.reset()
+        if self.telemetry.path:  # write episodes still running at exit too
+            atexit.register(_flush_episodes, weakref.ref(self))
+
+    def __getstate__(self):  # a lock cannot be copied; a copy gets its own
+        return {k: v for k, v in self.__dict__.items() if k != "_counter_lock"}
+
+    def __setstate__(self, state):
+        super().__setstate__(state)
+        self._counter_lock = threading.Lock()
 
     # ------------------------------------------------------------------ LeRobot plumbing
     @classmethod
@@ -115,17 +130,28 @@ class HierVLAPolicy(PreTrainedPolicy):
         return [p for p in self.parameters() if p.requires_grad]
 
     def reset(self):
-        """Start a new episode: forget the skill, its step counter, the action queue and state history."""
-        if getattr(self, "_step", 0):
-            self.telemetry.end_episode()
-        self._step = 0
-        self._z: Tensor | None = None
-        self._queue: deque[Tensor] = deque()
-        self._history: deque[Tensor] = deque(maxlen=self.config.eef_history_length)
+        """Start a new episode (of the calling thread): forget its skill, step counter, queue and history."""
+        finished = self._episodes.pop(threading.get_ident(), None)
+        if finished is not None:
+            self.telemetry.record(finished)
+
+    @property
+    def episode(self) -> EpisodeState:
+        """The calling thread's episode state (created at its first step)."""
+        tid = threading.get_ident()
+        state = self._episodes.get(tid)
+        if state is None:
+            state = self._episodes[tid] = EpisodeState(self.config.eef_history_length)
+        return state
 
     def reset_counters(self):
         self.vlm_calls = 0
         self.low_level_calls = 0
+
+    def _count(self, name: str) -> None:
+        with self._counter_lock:
+            setattr(self, name, getattr(self, name) + 1)
+        setattr(self.episode, name, getattr(self.episode, name) + 1)
 
     # ------------------------------------------------------------------ input checks
     def _check_batch(self, batch: dict, training: bool) -> None:
@@ -288,7 +314,7 @@ class HierVLAPolicy(PreTrainedPolicy):
     def _query_skill(self, batch) -> Tensor:
         with self._vlm_context():
             z = self._skill(batch)
-        self.vlm_calls += 1
+        self._count("vlm_calls")
         return z.float()
 
     def _denoiser(self):
@@ -298,57 +324,74 @@ class HierVLAPolicy(PreTrainedPolicy):
 
     def _low_level_chunk(self, batch, k: int) -> Tensor:
         """One low-level call at step k of the horizon. Returns (B, chunk, A) normalised actions."""
-        history = torch.stack(list(self._history), dim=1)  # (B, h, F) state features, oldest first
+        history = torch.stack(list(self.episode.history), dim=1)  # (B, h, F) state features, oldest first
         state = history[:, -1]  # (B, F): the current step's
         k_t = torch.full((state.shape[0],), k, dtype=torch.long, device=state.device)
-        waypoints = self.waypoint_decoder(self._z, history, k_t, self.config.waypoint_query_times)
+        waypoints = self.waypoint_decoder(self.episode.z, history, k_t, self.config.waypoint_query_times)
         cond = self.low_level.condition(batch[self.config.wrist_camera_key], state, k_t, waypoints)
-        chunk = self.low_level.sample(cond, denoiser=self._denoiser())
-        self.low_level_calls += 1
+        episode = self.episode
+        if episode.noise is None:  # seeded by the run's seed and the episode's first state: the same
+            # actions whether tasks run one after another or in parallel threads
+            seed = (torch.initial_seed() * 1_000_003 + zlib.crc32(history[:, 0].cpu().numpy().tobytes())) % 2**63
+            episode.noise = torch.Generator(device=state.device).manual_seed(seed)
+        noise = torch.randn((state.shape[0], self.config.chunk_size, self.config.action_dim), device=state.device,
+                            dtype=cond.dtype, generator=episode.noise)
+        chunk = self.low_level.sample(cond, noise=noise, denoiser=self._denoiser())
+        self._count("low_level_calls")
         return chunk
 
     def _record_state(self, raw_state: Tensor) -> None:
         """Append the current state's features to the EEF history; at an episode start the past is the
         present (as training clamps the history to the episode's first frame)."""
         state = self.state_features(raw_state)  # (B, F)
-        if self._history and self._history[-1].shape[0] != state.shape[0]:
+        history = self.episode.history
+        if history and history[-1].shape[0] != state.shape[0]:
             raise ValueError("batch size changed within an episode; call policy.reset() between episodes.")
-        if not self._history:
-            self._history.extend([state] * self.config.eef_history_length)
+        if not history:
+            history.extend([state] * self.config.eef_history_length)
         else:
-            self._history.append(state)
+            history.append(state)
 
     def _observe(self, batch) -> int:
         """Record the state, query the VLM at a horizon start; returns k (step within the horizon)."""
         self._record_state(batch[OBS_STATE])
-        k = self._step % self.config.skill_horizon
+        episode = self.episode
+        k = episode.step % self.config.skill_horizon
         if k == 0:
-            self._z = self._query_skill(batch)
-            self._queue.clear()  # a new skill: actions planned for the old one are dropped
+            episode.z = self._query_skill(batch)
+            episode.queue.clear()  # a new skill: actions planned for the old one are dropped
         return k
 
     @torch.inference_mode()
     def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
         """The low level's action chunk for the current step (B, chunk, A); advances nothing."""
         self._check_batch(batch, training=False)
-        if self._z is None:
-            self._z = self._query_skill(batch)
-        if not self._history:
+        episode = self.episode
+        if episode.z is None:
+            episode.z = self._query_skill(batch)
+        if not episode.history:
             self._record_state(batch[OBS_STATE])
-        return self._low_level_chunk(batch, self._step % self.config.skill_horizon)
+        return self._low_level_chunk(batch, episode.step % self.config.skill_horizon)
 
     @torch.inference_mode()
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
         start = time.perf_counter()
         self._check_batch(batch, training=False)
-        vlm_before, low_before = self.vlm_calls, self.low_level_calls
         k = self._observe(batch)
-        if not self._queue:
+        episode = self.episode
+        if not episode.queue:
             chunk = self._low_level_chunk(batch, k)  # (B, T, A)
-            self._queue.extend(chunk[:, : self.config.n_action_steps].transpose(0, 1))  # n x (B, A)
-        action = self._queue.popleft()
-        self._step += 1
-        self.telemetry.step(time.perf_counter() - start, vlm=self.vlm_calls > vlm_before,
-                            low_level=self.low_level_calls > low_before)
+            episode.queue.extend(chunk[:, : self.config.n_action_steps].transpose(0, 1))  # n x (B, A)
+        action = episode.queue.popleft()
+        episode.step += 1
+        episode.latencies.append(time.perf_counter() - start)
         return action
 
+
+
+def _flush_episodes(policy_ref) -> None:
+    policy = policy_ref()
+    if policy is not None:
+        for state in list(policy._episodes.values()):
+            policy.telemetry.record(state)
+        policy._episodes.clear()

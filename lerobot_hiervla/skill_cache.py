@@ -88,21 +88,18 @@ def _file_digest(path: Path, h) -> None:
 
 
 def cache_key(policy, dataset_root: Path) -> str:
-    """sha256 over the stage-1 weights, the dataset's files and the high level's input settings."""
+    """sha256 over the high level's weights and state features (as loaded, so a fresh stage-2 run and its
+    `--resume=true` get the same key), the dataset's files and the high level's input settings."""
     cfg = policy.config
     h = hashlib.sha256()
     settings = {f: getattr(cfg, f) for f in HIGH_LEVEL_FIELDS}
     settings["effective_image_size"] = policy.high_level.image_size
     h.update(json.dumps(settings, sort_keys=True, default=str).encode())
-    folder = getattr(policy, "skill_checkpoint_folder", None)
-    if folder is not None:
-        _file_digest(Path(folder) / "model.safetensors", h)
-    else:  # no checkpoint file (tests, joint-trained weights): hash the high level's tensors themselves
-        tensors = {f"high_level.{k}": v for k, v in policy.high_level.state_dict().items()}
-        tensors.update({f"state_features.{k}": v for k, v in policy.state_features.state_dict().items()})
-        for k, v in sorted(tensors.items()):
-            h.update(k.encode())
-            h.update(v.detach().cpu().contiguous().numpy().tobytes())
+    tensors = {f"high_level.{k}": v for k, v in policy.high_level.state_dict().items()}
+    tensors.update({f"state_features.{k}": v for k, v in policy.state_features.state_dict().items()})
+    for k, v in sorted(tensors.items()):
+        h.update(k.encode())
+        h.update(v.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy().tobytes())  # any dtype
     for meta in sorted(Path(dataset_root).glob("meta/**/*")):
         if meta.is_file() and meta.suffix in (".json", ".jsonl", ".parquet"):
             _file_digest(meta, h)

@@ -1,16 +1,24 @@
-"""Per-episode inference counters and latency, for `make demo`, benchmarks and users' own logs.
+"""Per-episode inference state, counters and latency, for `make demo`, benchmarks and users' own logs.
 
 `lerobot-eval` prints success only; set `HIERVLA_STATS_PATH=/some/file.json` and the policy writes, after
 every finished episode and at exit, one JSON document with each episode's steps, VLM calls, low-level
 calls and `select_action` latency (median / p90 / mean, ms; preprocessing excluded).
+
+`lerobot-eval --env.max_parallel_tasks=N` runs tasks in threads that share one policy object, so the policy
+keeps one `EpisodeState` per thread: parallel tasks never see each other's step counter, skill, queue or
+history, and each finished episode is recorded on its own.
 """
 
 from __future__ import annotations
 
-import atexit
 import json
 import os
 import statistics
+import threading
+from collections import deque
+from dataclasses import dataclass, field
+
+from torch import Tensor
 
 
 def summarise(latencies_s: list[float]) -> dict[str, float]:
@@ -24,34 +32,50 @@ def summarise(latencies_s: list[float]) -> dict[str, float]:
     }
 
 
+@dataclass
+class EpisodeState:
+    """What `select_action` remembers within one episode (of one thread)."""
+
+    history_length: int
+    step: int = 0  # control steps taken
+    z: Tensor | None = None  # the current horizon's skill (B, d)
+    queue: deque = field(default_factory=deque)  # queued actions, each (B, A)
+    history: deque = field(init=False)  # recent state features, each (B, F), oldest first
+    noise: object = None  # torch.Generator of this episode's flow-matching noise
+    latencies: list = field(default_factory=list)
+    vlm_calls: int = 0
+    low_level_calls: int = 0
+
+    def __post_init__(self):
+        self.history = deque(maxlen=self.history_length)
+
+    def summary(self) -> dict:
+        return {"steps": self.step, "vlm_calls": self.vlm_calls, "low_level_calls": self.low_level_calls,
+                **summarise(self.latencies)}
+
+
 class EpisodeTelemetry:
+    """Finished episodes' summaries, written to `HIERVLA_STATS_PATH` (atomically) when it is set."""
+
     def __init__(self):
         self.episodes: list[dict] = []
-        self._new()
         self.path = os.environ.get("HIERVLA_STATS_PATH")
-        if self.path:
-            atexit.register(self.end_episode)
+        self._lock = threading.Lock()
 
-    def _new(self):
-        self.latencies: list[float] = []
-        self.vlm_calls = 0
-        self.low_level_calls = 0
-
-    def step(self, seconds: float, vlm: bool, low_level: bool) -> None:
-        self.latencies.append(seconds)
-        self.vlm_calls += int(vlm)
-        self.low_level_calls += int(low_level)
-
-    def end_episode(self) -> None:
-        if not self.latencies:
+    def record(self, episode: EpisodeState) -> None:
+        if not episode.step:
             return
-        self.episodes.append(
-            {"steps": len(self.latencies), "vlm_calls": self.vlm_calls, "low_level_calls": self.low_level_calls,
-             **summarise(self.latencies)}
-        )
-        self._new()
-        if self.path:
-            tmp = f"{self.path}.tmp"
-            with open(tmp, "w") as f:
-                json.dump({"episodes": self.episodes}, f, indent=1)
-            os.replace(tmp, self.path)
+        with self._lock:
+            self.episodes.append(episode.summary())
+            if self.path:
+                tmp = f"{self.path}.{threading.get_ident()}.tmp"
+                with open(tmp, "w") as f:
+                    json.dump({"episodes": self.episodes}, f, indent=1)
+                os.replace(tmp, self.path)
+
+    def __getstate__(self):  # a lock cannot be copied; a copy gets its own
+        return {k: v for k, v in self.__dict__.items() if k != "_lock"}
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self._lock = threading.Lock()

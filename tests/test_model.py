@@ -309,3 +309,44 @@ def test_unsupported_vlm_is_refused(tmp_path, tiny_dataset):
     LlamaConfig(hidden_size=32, num_hidden_layers=1, num_attention_heads=2, vocab_size=300).save_pretrained(tmp_path)
     with pytest.raises(ValueError, match="SmolVLM"):
         make_tiny_policy(tiny_config(tmp_path), tiny_dataset)
+
+
+def test_parallel_episodes_in_threads_match_sequential_ones(tiny_vlm, tiny_dataset):
+    """lerobot-eval --env.max_parallel_tasks runs tasks in threads sharing one policy: each thread's episode
+    keeps its own step, skill, queue and history, and gives the actions and counters it gives alone."""
+    import threading
+
+    cfg = tiny_config(tiny_vlm, skill_horizon=4, n_action_steps=2)
+    policy = make_tiny_policy(cfg, tiny_dataset).eval()
+    episodes = {"a": _obs(cfg, tiny_dataset, [0]), "b": _obs(cfg, tiny_dataset, [70])}
+
+    def run(name, out, barrier=None):
+        policy.reset()
+        actions = []
+        for _ in range(13):
+            if barrier is not None:
+                barrier.wait()  # lockstep: the two episodes interleave step by step
+            actions.append(policy.select_action(episodes[name]))
+        policy.reset()
+        out[name] = torch.cat(actions)
+
+    torch.manual_seed(0)
+    policy.reset_counters()
+    alone = {}
+    for name in episodes:
+        run(name, alone)
+    sequential = list(policy.telemetry.episodes)
+    torch.manual_seed(0)
+    policy.telemetry.episodes.clear()
+    together, barrier = {}, threading.Barrier(2)
+    threads = [threading.Thread(target=run, args=(n, together, barrier)) for n in episodes]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    for name in episodes:
+        torch.testing.assert_close(together[name], alone[name], rtol=0, atol=0)
+    assert len(policy.telemetry.episodes) == 2
+    for ep in sequential + policy.telemetry.episodes:
+        assert (ep["steps"], ep["vlm_calls"], ep["low_level_calls"]) == (13, 4, 7)  # ceil(13/4); 2+2+2+1 calls
+    assert policy.vlm_calls == 16 and policy.low_level_calls == 28  # 4 episodes in all
