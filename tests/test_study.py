@@ -125,3 +125,48 @@ def test_rerun_skips_everything_and_conflicts_are_refused(killed_then_resumed):
     assert info.stat().st_mtime_ns == mtime
     refused = study(wd, results, "--image-size", "32", "--steps", "report")
     assert refused.returncode == 2 and "--image-size=32 conflicts with 64" in refused.stderr
+
+
+def test_quick_defaults_yield_to_given_flags():
+    from lerobot_hiervla.study.cli import settings_from_args
+
+    s, _ = settings_from_args(["--quick"])
+    assert (s.task_ids, s.demos_per_task, s.eval_episodes, s.nas_sweep, s.curve) == ([0], 3, 2, False, False)
+    s, _ = settings_from_args(["--quick", "--task-ids=7", "--nas-sweep", "--eval-episodes", "3"])
+    assert (s.task_ids, s.nas_sweep, s.eval_episodes, s.demos_per_task) == ([7], True, 3, 3)
+    s, _ = settings_from_args([])
+    assert (s.suite, s.task_ids, s.image_size, s.demos_per_task, s.init_state_offset) == (
+        "libero_object", [0, 1, 2, 3, 4], 128, 40, 10)
+
+
+def test_settings_that_made_data_cannot_change(tmp_path):
+    from lerobot_hiervla.study.cli import SettingsConflict, check_and_store_settings
+    from lerobot_hiervla.study.protocol import Layout, Settings
+
+    layout = Layout(tmp_path)
+    check_and_store_settings(Settings(), layout)
+    check_and_store_settings(Settings(image_size=64), layout)  # nothing made yet: allowed
+    (layout.data / "meta").mkdir(parents=True)
+    with pytest.raises(SettingsConflict, match="--image-size=128 conflicts with 64"):
+        check_and_store_settings(Settings(image_size=128), layout)
+    check_and_store_settings(Settings(image_size=64, train_minutes=5), layout)  # no models yet
+    layout.runs.mkdir()
+    with pytest.raises(SettingsConflict, match="--train-minutes=40.0 conflicts with 5"):
+        check_and_store_settings(Settings(image_size=64), layout)
+    check_and_store_settings(Settings(image_size=64, train_minutes=5, policies=["act"]), layout)
+
+
+def test_a_checkpoint_cut_short_by_a_kill_is_not_resumed_from(tmp_path):
+    from lerobot_hiervla.study.train import checkpoints, last_checkpoint
+
+    out = tmp_path / "train"
+    for step in (2, 4):
+        d = out / "checkpoints" / f"{step:06d}"
+        (d / "pretrained_model").mkdir(parents=True)
+        (d / "pretrained_model" / "train_config.json").write_text("{}")
+        (d / "training_state").mkdir()
+        (d / "training_state" / "training_step.json").write_text(json.dumps({"step": step}))
+    assert checkpoints(out) == {} and last_checkpoint(out) is None  # no `last` link yet: none complete
+    (out / "checkpoints" / "last").symlink_to("000002")  # step 4 was being written when killed
+    assert list(checkpoints(out)) == [2]
+    assert last_checkpoint(out) == out / "checkpoints" / "last" / "pretrained_model"

@@ -108,10 +108,11 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", nargs="+", default=list(STEPS), choices=STEPS)
     p.add_argument("--no-nas-sweep", dest="nas_sweep", action="store_false",
                    help="skip the n_action_steps sweep (1, 2, 3, 5, 10) of the final HierVLA")
+    p.add_argument("--nas-sweep", dest="nas_sweep", action="store_true", help="run it with --quick too")
     p.add_argument("--no-curve", dest="curve", action="store_false",
                    help="skip evaluating intermediate checkpoints (learning curve)")
     p.add_argument("--quick", action="store_true",
-                   help="one task, 3 demos, 3 min training per policy, 2 eval episodes, no learning curve")
+                   help="one task, 3 demos, 3 min training per policy, 2 eval episodes, no sweep, no learning curve")
     # Advanced (tests, smoke runs).
     p.add_argument("--episode-length", type=int, default=None, help=argparse.SUPPRESS)
     p.add_argument("--fixed-steps", type=int, default=None, help=argparse.SUPPRESS)

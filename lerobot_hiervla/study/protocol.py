@@ -60,9 +60,9 @@ class Settings:
 
 
 def quick_settings(s: Settings, explicit: set[str]) -> Settings:
-    """`--quick`: one task, 3 demos, 3 min training per policy, 2 eval episodes (flags given win)."""
+    """`--quick`: one task, 3 demos, 3 min training per policy, 2 eval episodes, no sweep or curve (flags given win)."""
     quick = dict(task_ids=s.task_ids[:1], demos_per_task=3, train_minutes=3.0, eval_episodes=2,
-                 n_checkpoints=2, curve=False)
+                 n_checkpoints=2, curve=False, nas_sweep=False)
     for k, v in quick.items():
         if k not in explicit:
             setattr(s, k, v)

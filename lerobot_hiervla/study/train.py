@@ -129,6 +129,18 @@ class Trainer:
             step_now = max(checkpoints(out), default=0)
             remaining = budget_s - self.ledger.wall_s(name)
             target = state.get("target_steps")
+            if target is None and last is not None and fixed is None:  # calibrated: plan the rest
+                per_step = step_seconds(log) or 1.0
+                calib_wall = self.ledger.wall_s(name)
+                startup = max(0.0, calib_wall - step_now * per_step)
+                left = budget_s - calib_wall - startup
+                target = step_now + max(0, int(left / per_step * SAFETY))
+                state.update(target_steps=target, save_freq=max(1, math.ceil(target / self.s.n_checkpoints)),
+                             per_step_s=round(per_step, 4), startup_s=round(startup, 1),
+                             calibration_wall_s=round(calib_wall, 1))
+                save_state()
+                self.say(f"[train] {name}: {per_step:.3f}s/step, start-up {startup:.0f}s -> {target} steps")
+                continue
             if target is not None and step_now >= target:
                 reason = "steps"
             elif fixed is None and remaining <= 0 and (step_now > 0 or restarts > 0):
@@ -150,18 +162,6 @@ class Trainer:
                 segment([*base, f"--steps={first}", f"--save_freq={save_freq}",
                          f"--log_freq={LOG_FREQ if fixed else 1}"], "train" if fixed else "calibrate",
                         None if fixed else deadline + 120)  # calibration may overrun a tiny budget
-                continue
-            if target is None:  # calibrated: plan the step count for the rest of the budget
-                per_step = step_seconds(log) or 1.0
-                calib_wall = self.ledger.wall_s(name)
-                startup = max(0.0, calib_wall - step_now * per_step)
-                left = budget_s - calib_wall - startup
-                target = step_now + max(0, int(left / per_step * SAFETY))
-                state.update(target_steps=target, save_freq=max(1, math.ceil(target / self.s.n_checkpoints)),
-                             per_step_s=round(per_step, 4), startup_s=round(startup, 1),
-                             calibration_wall_s=round(calib_wall, 1))
-                save_state()
-                self.say(f"[train] {name}: {per_step:.3f}s/step, start-up {startup:.0f}s -> {target} steps")
                 continue
             self.say(f"[train] {name}: resume at step {step_now}/{target} ({remaining:.0f}s of budget left)")
             segment([bin_path("lerobot-train"), "--resume=true", f"--config_path={last / 'train_config.json'}",
