@@ -93,18 +93,25 @@ def produce_episode(job: dict) -> dict:
 
 # ----------------------------------------------------------------------------- main side
 class _DeferSigint:
-    """Hold Ctrl-C while an episode is being written, then re-raise it: no half-written episode."""
+    """Hold Ctrl-C / SIGTERM while an episode is being written, then re-raise: no half-written episode."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
     def __enter__(self):
         self.hit = False
-        self.old = signal.signal(signal.SIGINT, lambda *_: setattr(self, "hit", True))
+        self.old = [signal.signal(s, lambda *_: setattr(self, "hit", True)) for s in self.SIGNALS]
         return self
 
     def __exit__(self, *exc):
-        signal.signal(signal.SIGINT, self.old)
+        for s, old in zip(self.SIGNALS, self.old):
+            signal.signal(s, old)
         if self.hit:
             raise KeyboardInterrupt
         return False
+
+
+def _interrupt(*_):
+    raise KeyboardInterrupt
 
 
 def generate_demos(suite: str, task_ids, episodes_per_task: int, out, repo_id: str | None = None,
@@ -257,6 +264,10 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"task ids {bad} not in {args.suite}; valid: 0..{N_TASKS[args.suite] - 1}")
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+    # Stop cleanly on Ctrl-C, on `kill -INT` of a background run (whose shell ignored SIGINT) and on
+    # SIGTERM (a session or job ending): saved episodes stay, a rerun resumes.
+    signal.signal(signal.SIGINT, _interrupt)
+    signal.signal(signal.SIGTERM, _interrupt)
     try:
         s = generate_demos(args.suite, args.task_ids, args.episodes_per_task, args.out, args.repo_id,
                            args.init_state_offset, args.workers, args.seed, args.max_attempts,
