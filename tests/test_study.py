@@ -131,7 +131,8 @@ def test_quick_defaults_yield_to_given_flags():
     from lerobot_hiervla.study.cli import settings_from_args
 
     s, _ = settings_from_args(["--quick"])
-    assert (s.task_ids, s.demos_per_task, s.eval_episodes, s.nas_sweep, s.curve) == ([0], 3, 2, False, False)
+    assert (s.task_ids, s.demos_per_task, s.eval_episodes, s.nas_sweep, s.curve, s.episode_length) == (
+        [0], 3, 2, False, False, 100)
     s, _ = settings_from_args(["--quick", "--task-ids=7", "--nas-sweep", "--eval-episodes", "3"])
     assert (s.task_ids, s.nas_sweep, s.eval_episodes, s.demos_per_task) == ([7], True, 3, 3)
     s, _ = settings_from_args([])
@@ -157,7 +158,7 @@ def test_settings_that_made_data_cannot_change(tmp_path):
 
 
 def test_a_checkpoint_cut_short_by_a_kill_is_not_resumed_from(tmp_path):
-    from lerobot_hiervla.study.train import checkpoints, last_checkpoint
+    from lerobot_hiervla.study.train import checkpoints, last_checkpoint, prune_optimizer_states
 
     out = tmp_path / "train"
     for step in (2, 4):
@@ -170,3 +171,12 @@ def test_a_checkpoint_cut_short_by_a_kill_is_not_resumed_from(tmp_path):
     (out / "checkpoints" / "last").symlink_to("000002")  # step 4 was being written when killed
     assert list(checkpoints(out)) == [2]
     assert last_checkpoint(out) == out / "checkpoints" / "last" / "pretrained_model"
+    for step in (1, 2):  # an older complete checkpoint loses its optimizer state, the newest keeps it
+        d = out / "checkpoints" / f"{step:06d}" / "training_state"
+        d.mkdir(parents=True, exist_ok=True)
+        (d / "optimizer_state.safetensors").write_text("x")
+        (d / "training_step.json").write_text(json.dumps({"step": step}))
+        (d.parent / "pretrained_model").mkdir(exist_ok=True)
+    prune_optimizer_states(out)
+    assert not (out / "checkpoints" / "000001" / "training_state" / "optimizer_state.safetensors").exists()
+    assert (out / "checkpoints" / "000002" / "training_state" / "optimizer_state.safetensors").exists()

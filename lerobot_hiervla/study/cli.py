@@ -112,9 +112,10 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--no-curve", dest="curve", action="store_false",
                    help="skip evaluating intermediate checkpoints (learning curve)")
     p.add_argument("--quick", action="store_true",
-                   help="one task, 3 demos, 3 min training per policy, 2 eval episodes, no sweep, no learning curve")
+                   help="1 task, 3 demos, 3 min training per policy, 2 eval episodes of <= 100 steps, no sweep or curve")
     # Advanced (tests, smoke runs).
-    p.add_argument("--episode-length", type=int, default=None, help=argparse.SUPPRESS)
+    p.add_argument("--episode-length", type=int, default=None,
+                   help="cut evaluation episodes at N steps (default and 0: LeRobot's per-suite limit; 100 with --quick)")
     p.add_argument("--fixed-steps", type=int, default=None, help=argparse.SUPPRESS)
     p.add_argument("--vlm-size", choices=("small", "tiny"), default=d.vlm_size, help=argparse.SUPPRESS)
     p.add_argument("--n-checkpoints", type=int, default=d.n_checkpoints, help=argparse.SUPPRESS)
@@ -133,6 +134,8 @@ def settings_from_args(argv: list[str] | None = None) -> tuple[Settings, argpars
              if any(t == o or t.startswith(o + "=") for o in a.option_strings for t in tokens)}
     if args.quick:
         s = quick_settings(s, given)
+    if s.episode_length == 0:  # 0 = LeRobot's per-suite limit
+        s.episode_length = None
     return s, args
 
 

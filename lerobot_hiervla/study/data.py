@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import signal
 
 from lerobot_hiervla.study.ledger import Ledger, run_logged, tail
 from lerobot_hiervla.study.protocol import REPO_ID, SMALL_VLM, Layout, Settings, bin_path, subprocess_env
@@ -34,7 +35,7 @@ def make_demos(s: Settings, layout: Layout, ledger: Ledger, say=print) -> dict:
     log = layout.logs / "demos.log"
     say(f"[demos] recording {s.demos_per_task} episodes x tasks {s.task_ids} of {s.suite} at {s.image_size} px")
     rec = run_logged(demos_command(s, layout), log, subprocess_env(), ledger, {"run": "demos", "kind": "demos"},
-                     layout.root / ".demos.segment.json")
+                     layout.root / ".demos.segment.json", death_signal=signal.SIGINT)
     if rec["returncode"] != 0:
         raise RuntimeError(f"hiervla-demos failed (exit {rec['returncode']}); log {log}:\n{tail(log)}")
     counts = {t: sum(1 for e in recorded_episodes(layout) if e["task_id"] == t) for t in s.task_ids}

@@ -23,11 +23,13 @@ HEARTBEAT_S = float(os.environ.get("HIERVLA_STUDY_HEARTBEAT_S", "5"))
 _PR_SET_PDEATHSIG = 1
 
 
-def _die_with_parent() -> None:
-    try:
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
-    except OSError:
-        pass
+def _die_with_parent(sig: int):
+    def set_signal() -> None:
+        try:
+            ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, sig)
+        except OSError:
+            pass
+    return set_signal
 
 
 class Ledger:
@@ -72,9 +74,11 @@ class Ledger:
 
 
 def run_logged(cmd: list[str], log: Path, env: dict, ledger: Ledger, record: dict, heartbeat: Path,
-               deadline: float | None = None, progress=None) -> dict:
+               deadline: float | None = None, progress=None, death_signal: int = signal.SIGKILL) -> dict:
     """Run `cmd` (stdin closed, output to `log`), beating `heartbeat`; stop it at `deadline` (epoch s).
 
+    The child gets `death_signal` if the study dies (SIGINT lets `hiervla-demos` finish the episode it is
+    writing).
     `progress()` returns the step reached so far (stored with each beat). Returns the ledger record:
     `record` + wall_s, returncode, stopped_at_deadline, step.
     """
@@ -86,7 +90,7 @@ def run_logged(cmd: list[str], log: Path, env: dict, ledger: Ledger, record: dic
         f.write(f"\n$ {' '.join(cmd)}\n")
         f.flush()
         proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env,
-                                preexec_fn=_die_with_parent)
+                                preexec_fn=_die_with_parent(death_signal))
         while True:
             try:
                 proc.wait(timeout=HEARTBEAT_S)

@@ -60,9 +60,14 @@ class Settings:
 
 
 def quick_settings(s: Settings, explicit: set[str]) -> Settings:
-    """`--quick`: one task, 3 demos, 3 min training per policy, 2 eval episodes, no sweep or curve (flags given win)."""
+    """`--quick`: 1 task, 3 demos, 3 min training per policy, 2 eval episodes of <= 100 steps, no sweep or curve.
+
+    Flags given on the command line win over these.
+    """
+    # Episodes are cut at 100 steps: a quick run checks the plumbing (its policies train for minutes and do
+    # not succeed), and 280-step libero_object episodes cost ~10 min each on a busy 2-core CPU.
     quick = dict(task_ids=s.task_ids[:1], demos_per_task=3, train_minutes=3.0, eval_episodes=2,
-                 n_checkpoints=2, curve=False, nas_sweep=False)
+                 n_checkpoints=2, curve=False, nas_sweep=False, episode_length=100)
     for k, v in quick.items():
         if k not in explicit:
             setattr(s, k, v)

@@ -61,8 +61,10 @@ def task_result(layout: Layout, variant: str, task_id: int) -> dict | None:
     if stats.is_file():
         eps = json.loads(stats.read_text())["episodes"]
         out["vlm_calls_per_episode"] = round(sum(e["vlm_calls"] for e in eps) / len(eps), 2) if eps else None
-        out["mean_episode_length"] = round(sum(e["steps"] for e in eps) / len(eps), 1) if eps else None
-        out["episode_length_source"] = "policy steps (HIERVLA_STATS_PATH)"
+        out["telemetry_episodes"] = len(eps)  # the policy's own per-episode record (should equal `episodes`)
+        if out["mean_episode_length"] is None and eps:
+            out["mean_episode_length"] = round(sum(e["steps"] for e in eps) / len(eps), 1)
+            out["episode_length_source"] = "policy steps (HIERVLA_STATS_PATH)"
     return out
 
 
@@ -116,6 +118,10 @@ def collect(s: Settings, layout: Layout, ledger: Ledger) -> dict:
             res["not_run"].append(f"{p}: training not finished")
         if ev["tasks_evaluated"] < len(s.task_ids):
             res["not_run"].append(f"{p}: evaluated on {ev['tasks_evaluated']}/{len(s.task_ids)} tasks")
+        short = [t for t, r in ev["per_task"].items() if r.get("telemetry_episodes", r["episodes"]) != r["episodes"]]
+        if short:
+            res["not_run"].append(f"{p}: VLM calls per episode averaged over fewer episodes than evaluated "
+                                  f"(the policy's telemetry recorded fewer) on tasks {short}")
         pts = curve(layout, p, s.task_ids, ev)
         if len(pts) > 1:
             res["learning_curves"][p] = pts

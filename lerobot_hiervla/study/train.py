@@ -56,6 +56,15 @@ def _step(d: Path) -> int | None:
     return json.loads(state.read_text())["step"] if state.is_file() else None
 
 
+def prune_optimizer_states(out: Path) -> None:
+    """Delete the optimizer state of every complete checkpoint but the newest (resuming needs only that one;
+    Diffusion Policy's is 2.2 GB per checkpoint). Intermediate checkpoints keep their weights for the curve."""
+    done = checkpoints(out)
+    for step, model in done.items():
+        if step < max(done):
+            (model.parent / "training_state" / "optimizer_state.safetensors").unlink(missing_ok=True)
+
+
 def last_checkpoint(out: Path) -> Path | None:
     """`checkpoints/last/pretrained_model` once a checkpoint is complete."""
     last = out / "checkpoints" / "last" / "pretrained_model"
@@ -109,6 +118,7 @@ class Trainer:
                     if str(step) not in ckpt_times:
                         ckpt_times[str(step)] = round(spent_before + time.time() - seg_start, 1)
                         times_path.write_text(json.dumps(ckpt_times, indent=1))
+                        prune_optimizer_states(out)
                 return max(checkpoints(out), default=0)
             return beat
 
@@ -168,6 +178,7 @@ class Trainer:
                      f"--steps={target}", f"--save_freq={state['save_freq']}", f"--log_freq={LOG_FREQ}"],
                     "train", deadline)
 
+        prune_optimizer_states(out)
         ckpts = checkpoints(out)
         state.update(done=True, finished_by=reason, steps_reached=max(ckpts, default=0),
                      wall_s=round(self.ledger.wall_s(name), 1), budget_s=round(budget_s, 1),
