@@ -1,5 +1,5 @@
 # lerobot_hiervla: set-up, the embedded demo, the test suite.
-# `make demo` and `make test` run `make setup` first when it is needed (stamp file in .venv).
+# `make quickstart` and `make test` run `make setup` first when it is needed (stamp file in .venv).
 SHELL := /bin/bash
 .DEFAULT_GOAL := help
 
@@ -14,11 +14,11 @@ export PYOPENGL_PLATFORM ?= egl
 export HF_HUB_OFFLINE ?= 1
 export TOKENIZERS_PARALLELISM ?= false
 
-.PHONY: help setup demo test test-fast bench clean
+.PHONY: help setup quickstart test test-fast bench clean
 
 help:
 	@echo "make setup   - .venv (Python 3.12), editable install, LIBERO usable offline"
-	@echo "make demo    - tiny VLM + LIBERO demos -> stage 1 -> stage 2 -> lerobot-eval on LIBERO"
+	@echo "make quickstart - tiny VLM + LIBERO expert demos -> stage 1 -> stage 2 -> lerobot-eval on LIBERO"
 	@echo "make test    - the whole test suite"
 	@echo "make bench   - hiervla-bench --quick (SmolVLA / Diffusion Policy side by side)"
 
@@ -26,14 +26,14 @@ $(STAMP): pyproject.toml
 	@test -n "$(PYTHON312)" || { echo "Python 3.12 not found (needed by lerobot 0.6). Install it or pass PYTHON312=/path/to/python3.12"; exit 1; }
 	@test -x $(PY) || $(PYTHON312) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[test,bench]'
-	$(PY) -m lerobot_hiervla.libero.offline --check
+	$(PY) -m pip install -q -e '.[libero,test,bench]'
+	$(VENV)/bin/hiervla-libero-setup --check
 	@touch $(STAMP)
 
 setup: $(STAMP)
 
-demo: $(STAMP)
-	$(PY) -m lerobot_hiervla.demo --out .demo
+quickstart: $(STAMP)
+	$(VENV)/bin/hiervla-quickstart --out .quickstart
 
 test: $(STAMP)
 	$(PY) -m pytest -q tests
@@ -45,4 +45,4 @@ bench: $(STAMP)
 	$(VENV)/bin/hiervla-bench --quick --json outputs/bench.json --plot docs/latency_vs_horizon.png --doc docs/benchmarks.md
 
 clean:
-	rm -rf .demo outputs .pytest_cache
+	rm -rf .quickstart outputs .pytest_cache

@@ -144,6 +144,9 @@ class HierVLAConfig(PreTrainedConfig):
 
         def need(cond: bool, msg: str):
             if not cond:
+                # Logged as well as raised: a CLI parser (draccus) replaces the exception's text with
+                # "Couldn't instantiate class", and the user must still read which field is wrong.
+                logging.getLogger(__name__).error("HierVLAConfig: %s", msg)
                 raise ValueError(f"HierVLAConfig: {msg}")
 
         need(self.stage in STAGES, f"stage={self.stage!r}; choose one of {STAGES} (--policy.stage=...).")

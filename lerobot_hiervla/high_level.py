@@ -25,6 +25,9 @@ def load_vlm(name: str, load_weights: bool) -> nn.Module:
     """
     from transformers import AutoConfig, AutoModelForImageTextToText
 
+    from .paths import local_path_or_hub_id
+
+    name = str(local_path_or_hub_id(name, "vlm_model_name"))
     config = AutoConfig.from_pretrained(name)
     if config.model_type not in SUPPORTED_VLM_TYPES:
         raise ValueError(

@@ -14,7 +14,9 @@ control step. VLM: `{vlm}` (first {layers} LM layers). This checkpoint was train
 
 ### Install
 ```bash
-pip install lerobot_policy_hiervla   # next to lerobot[libero,smolvla]==0.6.*
+# from a checkout of the lerobot_hiervla repository (distribution: lerobot_policy_hiervla)
+pip install '.[libero]'      # next to lerobot >=0.6.1,<0.7; plain `pip install .` without LIBERO
+hiervla-libero-setup         # once, for LIBERO evaluation
 ```
 LeRobot discovers the plugin by its distribution name; `--policy.type=hiervla` then works in every CLI.
 

@@ -34,14 +34,16 @@ SKILL_PREFIXES = ("high_level.", "waypoint_decoder.", "state_features.")
 
 def resolve_checkpoint(path_or_repo: str) -> Path:
     """A local `pretrained_model` folder, or a hub id downloaded to the local cache."""
-    p = Path(path_or_repo).expanduser()
-    if p.is_dir():
-        return p
-    if p.exists() or str(path_or_repo).startswith((".", "/", "~")):
-        raise FileNotFoundError(f"skill_checkpoint={path_or_repo!r} is not a folder with a HierVLA checkpoint.")
+    from .paths import local_path_or_hub_id
+
+    found = local_path_or_hub_id(path_or_repo, "skill_checkpoint")
+    if isinstance(found, Path):
+        if not found.is_dir():
+            raise FileNotFoundError(f"skill_checkpoint={path_or_repo!r} is a file; pass its pretrained_model folder.")
+        return found
     from huggingface_hub import snapshot_download
 
-    return Path(snapshot_download(str(path_or_repo), allow_patterns=["*.json", "*.safetensors"]))
+    return Path(snapshot_download(found, allow_patterns=["*.json", "*.safetensors"]))
 
 
 def load_skill_checkpoint(policy, path_or_repo: str) -> None:

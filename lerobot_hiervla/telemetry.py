@@ -1,4 +1,4 @@
-"""Per-episode inference state, counters and latency, for `make demo`, benchmarks and users' own logs.
+"""Per-episode inference state, counters and latency, for `make quickstart`, benchmarks and users' own logs.
 
 `lerobot-eval` prints success only; set `HIERVLA_STATS_PATH=/some/file.json` and the policy writes, after
 every finished episode and at exit, one JSON document with each episode's steps, VLM calls, low-level

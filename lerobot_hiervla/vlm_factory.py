@@ -2,7 +2,7 @@
 
 Nothing here downloads. A folder written by :func:`write_vlm_folder` holds `config.json` and a tokenizer
 (plus weights when asked) and loads with `AutoModelForImageTextToText` / `AutoTokenizer` exactly like a
-hub snapshot, so `HierVLAConfig.vlm_model_name` can point at it. Used by `make demo` (tiny VLM with
+hub snapshot, so `HierVLAConfig.vlm_model_name` can point at it. Used by `make quickstart` (tiny VLM with
 weights), the real-architecture test and the benchmarks (config only, random weights at real size).
 """
 

@@ -88,3 +88,26 @@ def test_push_to_hub_uploads_weights_config_and_card(tiny_vlm, tiny_dataset, tmp
     assert {"config.json", "model.safetensors", "README.md", "train_config.json"} <= set(uploaded["files"])
     assert "lerobot-eval --policy.path=me/hiervla" in uploaded["card"]
     assert "*.safetensors" in uploaded["patterns"] and "*.json" in uploaded["patterns"]
+
+
+def _fails(cmd) -> str:
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=300, stdin=subprocess.DEVNULL,
+                         env={**os.environ, "HF_HUB_OFFLINE": "1"})
+    assert out.returncode != 0, out.stdout[-2000:]
+    return out.stdout + out.stderr
+
+
+@pytest.mark.slow
+def test_bad_command_line_values_reach_the_user_as_our_message(tiny_vlm, tiny_dataset, tmp_path):
+    base = [BIN / "lerobot-train", "--policy.type=hiervla", *TINY_FLAGS, f"--dataset.repo_id={tiny_dataset.repo_id}",
+            f"--dataset.root={tiny_dataset.root}", "--steps=1", "--wandb.enable=false"]
+    log = _fails([*base, f"--policy.vlm_model_name={tiny_vlm}", "--policy.skill_horizon=0",
+                  f"--output_dir={tmp_path / 'a'}"])
+    assert "skill_horizon=0 must be >= 1" in log, log[-3000:]
+    log = _fails([*base, "--policy.vlm_model_name=/nonexistent/vlm", f"--output_dir={tmp_path / 'b'}"])
+    assert "vlm_model_name='/nonexistent/vlm': no such file" in log, log[-3000:]
+    for missing in ("/nonexistent/ckpt", "outputs/nope/checkpoints/last/pretrained_model", "ckpt"):
+        log = _fails([*base, f"--policy.vlm_model_name={tiny_vlm}", "--policy.stage=control",
+                      f"--policy.skill_checkpoint={missing}", f"--output_dir={tmp_path / 'c'}"])
+        assert f"skill_checkpoint={missing!r}: no such file" in log, log[-3000:]
+        assert "connect" not in log.lower().split("skill_checkpoint=")[-1], log[-3000:]  # no hub lookup

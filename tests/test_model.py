@@ -241,7 +241,7 @@ def test_model_card_tells_how_to_use(tiny_vlm, tiny_dataset, monkeypatch):
     cfg = tiny_config(tiny_vlm, repo_id="me/hiervla_libero")
     policy = make_tiny_policy(cfg, tiny_dataset)
     card = str(policy.generate_model_card("local/data", "hiervla", None, None))
-    for needle in ("pip install lerobot_policy_hiervla", "--policy.stage=skill", "--policy.stage=control",
+    for needle in ("pip install '.[libero]'", "hiervla-libero-setup", "--policy.stage=skill", "--policy.stage=control",
                    "lerobot-eval --policy.path=me/hiervla_libero", "--env.type=libero"):
         assert needle in card, needle
 

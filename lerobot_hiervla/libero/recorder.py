@@ -47,22 +47,10 @@ LIBERO_FEATURES = libero_features(IMAGE_SIZE)
 
 # ----------------------------------------------------------------------------- libero set-up
 def setup_libero() -> None:
-    """Make `import libero` safe and offline: config file present, assets from the PyPI asset wheels.
+    """Fail early, naming the set-up command, when `import libero` would prompt or miss its assets."""
+    from lerobot_hiervla.libero.offline import require_libero_config
 
-    hf-libero looks for assets next to its package and otherwise downloads them from the Hub; its
-    module-level cache `_assets_path_cache` is the one place that selects the folder, so point it at
-    the asset tree the config names.
-    """
-    from lerobot_hiervla.libero.offline import ensure_libero_config, find_assets_dir
-
-    ensure_libero_config()
-    import libero.libero as ll
-
-    cached = getattr(ll, "_assets_path_cache", None)
-    if not (cached and os.path.isdir(cached)):
-        assets = find_assets_dir()
-        if assets is not None:
-            ll._assets_path_cache = str(assets)
+    require_libero_config()
 
 
 def get_suite(name: str):

@@ -1,4 +1,5 @@
-"""`make demo`: the whole product on the embedded default, offline, on a CPU, in minutes.
+"""`hiervla-quickstart` (`make quickstart`): the whole product on the embedded default, offline, on a CPU,
+in minutes.
 
 1. a tiny SmolVLM (real classes, toy size, byte-level tokenizer) written to a local folder;
 2. a tiny LeRobot v3.0 dataset recorded from the real LIBERO simulator by the scripted expert
@@ -68,7 +69,7 @@ def last_train_line(log: Path) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out", default=".demo", help="work folder (default .demo)")
+    parser.add_argument("--out", default=".quickstart", help="work folder (default .quickstart)")
     parser.add_argument("--episodes", type=int, default=2, help="expert demonstrations to record")
     parser.add_argument("--skill-steps", type=int, default=40)
     parser.add_argument("--control-steps", type=int, default=40)
@@ -87,9 +88,9 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.update({k: env[k] for k in ("HF_HUB_OFFLINE", "MUJOCO_GL", "PYOPENGL_PLATFORM")})
     t0 = time.time()
 
-    from lerobot_hiervla.libero.offline import check_libero_config, ensure_libero_config
+    from lerobot_hiervla.libero.offline import require_libero_config
 
-    check_libero_config(ensure_libero_config())
+    require_libero_config()
 
     vlm = out / "tiny_vlm"
     if not (vlm / "config.json").is_file():
@@ -128,7 +129,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"      steps: {ep['steps']}  VLM calls: {ep['vlm_calls']}  low-level calls: {ep['low_level_calls']}")
     print(f"      select_action latency per step: median {ep['median_ms']:.1f} ms, p90 {ep['p90_ms']:.1f} ms, "
           f"mean {ep['mean_ms']:.1f} ms")
-    print(f"demo finished in {time.time() - t0:.0f}s; outputs in {out}")
+    print(f"quickstart finished in {time.time() - t0:.0f}s; outputs in {out}")
     return 0
 
 
