@@ -102,7 +102,7 @@ def test_every_step_writes_its_outputs(killed_then_resumed):
         assert p["eval"]["episodes"] == 1 and p["eval"]["tasks_evaluated"] == 1
         assert all(v == STEPS for v in p["train_steps"].values()) and p["train_wall_s"] > 0
     assert res["policies"]["hiervla"]["eval"]["vlm_calls_per_episode"] == stats["episodes"][0]["vlm_calls"]
-    assert "hiervla n_action_steps=2: disabled (--no-nas-sweep)" in res["not_run"]
+    assert "hiervla n_action_steps=2: off in these settings (--quick or --no-nas-sweep)" in res["not_run"]
     readme = (results / "README.md").read_text()
     assert "| hiervla |" in readme and "| act |" in readme and "lerobot-eval" in readme
     assert (results / "success_per_task.png").stat().st_size > 1000

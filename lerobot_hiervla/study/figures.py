@@ -26,11 +26,13 @@ def success_plot(res: dict, path: Path) -> Path | None:
     plt = _plt()
     tasks = [str(t) for t in res["task_ids"]]
     width = 0.8 / len(pols)
-    fig, ax = plt.subplots(figsize=(1.2 + 1.1 * len(tasks), 3.2))
+    fig, ax = plt.subplots(figsize=(max(5.0, 1.2 + 1.1 * len(tasks)), 3.4))
     for i, (p, per_task) in enumerate(pols.items()):
         xs = [j + i * width for j, t in enumerate(tasks) if t in per_task]
         ys = [100 * per_task[t]["success_rate"] for t in tasks if t in per_task]
-        ax.bar(xs, ys, width, label=p)
+        bars = ax.bar(xs, ys, width, label=p)
+        ax.bar_label(bars, [f"{per_task[t]['successes']}/{per_task[t]['episodes']}" for t in tasks if t in per_task],
+                     fontsize=6)
     ax.set_xticks([j + 0.4 - width / 2 for j in range(len(tasks))], [f"task {t}" for t in tasks])
     ax.set_ylabel("success %")
     ax.set_ylim(0, 105)

@@ -133,10 +133,10 @@ def collect(s: Settings, layout: Layout, ledger: Ledger) -> dict:
                                             "episodes": r["episodes"], "vlm_calls_per_episode": r["vlm_calls_per_episode"],
                                             "per_task": {t: v["success_rate"] for t, v in r["per_task"].items()}}
             else:
-                why = "disabled (--no-nas-sweep)" if not s.nas_sweep else "not evaluated"
+                why = "off in these settings (--quick or --no-nas-sweep)" if not s.nas_sweep else "not evaluated"
                 res["not_run"].append(f"hiervla n_action_steps={k}: {why}")
     if not res["learning_curves"]:
-        why = "disabled (--no-curve)" if not s.curve else "no intermediate checkpoints evaluated"
+        why = "off in these settings (--quick or --no-curve)" if not s.curve else "no intermediate checkpoints evaluated"
         res["not_run"].append(f"learning curves: {why}")
     return res
 
@@ -181,6 +181,10 @@ def markdown(res: dict, s: Settings, layout: Layout) -> str:
         vlm = ev["vlm_calls_per_episode"] if ev["vlm_calls_per_episode"] is not None else "–"
         lines.append(f"| {p} | " + " | ".join(cells) + f" | {pct(ev['success_rate'])} | {ev['episodes']} | {steps} | "
                      f"{r['train_wall_s']:.0f} | {vlm} |")
+    if not s.fixed_steps:
+        lines += ["", f"Budget per policy: {60 * s.train_minutes:.0f} s. A run's first segment (a 5-10 step calibration "
+                  "that ends with a checkpoint) is never cut short, so a budget below start-up + calibration is "
+                  "overrun: the table shows the wall-clock actually spent."]
     if res["nas_sweep"]:
         lines += ["", "## HierVLA, executed low-level steps per chunk (Table II style)", "",
                   "| n_action_steps | success % | episodes | VLM calls / ep |", "|---:|---:|---:|---:|"]
