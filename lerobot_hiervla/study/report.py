@@ -122,6 +122,8 @@ def collect(s: Settings, layout: Layout, ledger: Ledger) -> dict:
         if short:
             res["not_run"].append(f"{p}: VLM calls per episode averaged over fewer episodes than evaluated "
                                   f"(the policy's telemetry recorded fewer) on tasks {short}")
+        if base_policy(p) == "hiervla" and ev["episodes"] and ev["vlm_calls_per_episode"] is None:
+            res["not_run"].append(f"{p}: VLM calls per episode not recorded (the policy wrote no {STATS_FILE})")
         pts = curve(layout, p, s.task_ids, ev)
         if len(pts) > 1:
             res["learning_curves"][p] = pts
