@@ -43,13 +43,15 @@ def trajectory_similarity(future: Tensor, bandwidth: float, scale: Tensor | None
     return torch.exp(-diff.mean(dim=(-1, -2)) / bandwidth)
 
 
-def weighted_snn_loss(z: Tensor, weights: Tensor, temperature: float) -> Tensor:
+def weighted_snn_loss(z: Tensor, weights: Tensor, temperature: float, anchors: slice | None = None) -> Tensor:
     """The weighted Soft-Nearest-Neighbour loss of the module docstring.
 
     Args:
         z: (B, d) embeddings (normalised by the caller).
         weights: (B, B) similarities w_ij in [0, 1]; the diagonal is ignored.
         temperature: T > 0.
+        anchors: rows i the loss averages over (default all). Multi-process training passes the whole
+            global batch as neighbours and its own samples as anchors.
     Returns:
         scalar loss; 0 for B < 2 (no neighbours to compare).
     """
@@ -67,7 +69,32 @@ def weighted_snn_loss(z: Tensor, weights: Tensor, temperature: float) -> Tensor:
     # A row whose weights are all 0 (no similar future in the batch) carries no neighbour information.
     has_neighbour = torch.isfinite(log_numerator)
     per_sample = (log_denominator - log_numerator).masked_fill(~has_neighbour, 0.0)
+    if anchors is not None:
+        per_sample, has_neighbour = per_sample[anchors], has_neighbour[anchors]
     return per_sample.sum() / has_neighbour.sum().clamp_min(1)
+
+
+def gather_across_processes(*tensors: Tensor) -> tuple[list[Tensor], slice]:
+    """Concatenate each (B, ...) tensor over all training processes (gradients flow back to their owners);
+    returns them and the slice of this process's rows. A single process gets its tensors back."""
+    dist = torch.distributed
+    b = tensors[0].shape[0]
+    if not (dist.is_available() and dist.is_initialized()) or dist.get_world_size() == 1:
+        return list(tensors), slice(0, b)
+    from torch.distributed.nn.functional import all_gather
+
+    rank = dist.get_rank()
+    out = []
+    for t in tensors:
+        parts = all_gather(t) if t.requires_grad else _gather_no_grad(t)
+        out.append(torch.cat(parts))
+    return out, slice(rank * b, (rank + 1) * b)
+
+
+def _gather_no_grad(t: Tensor) -> list[Tensor]:
+    parts = [torch.empty_like(t) for _ in range(torch.distributed.get_world_size())]
+    torch.distributed.all_gather(parts, t.contiguous())
+    return parts
 
 
 def waypoint_losses(pred: Tensor, target: Tensor, pose_dims: int, valid: Tensor | None = None) -> tuple[Tensor, Tensor]:

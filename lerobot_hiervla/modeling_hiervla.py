@@ -27,7 +27,6 @@ from __future__ import annotations
 import atexit
 import threading
 import time
-import weakref
 import zlib
 from contextlib import nullcontext
 
@@ -40,7 +39,13 @@ from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LAN
 from .configuration_hiervla import HierVLAConfig
 from .future_states import StateTable
 from .high_level import HighLevel
-from .losses import masked_flow_loss, trajectory_similarity, waypoint_losses, weighted_snn_loss
+from .losses import (
+    gather_across_processes,
+    masked_flow_loss,
+    trajectory_similarity,
+    waypoint_losses,
+    weighted_snn_loss,
+)
 from .low_level import LowLevelPolicy
 from .skill_cache import SkillCache, load_skill_checkpoint
 from .state_features import StateFeatures
@@ -81,6 +86,8 @@ class HierVLAPolicy(PreTrainedPolicy):
         if dataset_meta is not None and not _weights_from_checkpoint and config.stage != "control":
             # A fresh run fits the state features on its training data; checkpoints carry theirs.
             self.state_features.fit(self.state_table().states)
+        if config.stage == "skill":
+            self.low_level.requires_grad_(False)  # stage 1 never trains it (stage 2 builds its own)
         if config.stage == "control":
             if not _weights_from_checkpoint:
                 load_skill_checkpoint(self, config.skill_checkpoint)
@@ -90,8 +97,9 @@ class HierVLAPolicy(PreTrainedPolicy):
         self._episodes: dict[int, EpisodeState] = {}  # thread id -> that thread's episode
         self._counter_lock = threading.Lock()
         self.reset_counters()
-        if self.telemetry.path:  # write episodes still running at exit too
-            atexit.register(_flush_episodes, weakref.ref(self))
+        if self.telemetry.path:  # write episodes still running at exit too (lerobot-eval resets only
+            # before an episode, so its last one ends here); the hook holds these two, not the policy
+            atexit.register(_flush_episodes, self.telemetry, self._episodes)
 
     def __getstate__(self):  # a lock cannot be copied; a copy gets its own
         return {k: v for k, v in self.__dict__.items() if k != "_counter_lock"}
@@ -230,14 +238,18 @@ class HierVLAPolicy(PreTrainedPolicy):
     def _skill_space_losses(self, batch, z: Tensor) -> dict[str, Tensor]:
         """SNN over future-trajectory similarity + waypoint losses at a random low-level step k."""
         cfg, idx = self.config, batch["index"]
-        weights = self.future_similarity(idx)  # (B, B)
+        # The SNN compares each sample with the whole global batch (all processes' samples), so N processes
+        # with batch B optimise what one process with batch N*B does.
+        (z_all, idx_all), mine = gather_across_processes(z, idx.to(z.device))
+        weights = self.future_similarity(idx_all.cpu())  # (B_all, B_all)
         k = torch.randint(0, cfg.skill_horizon, (z.shape[0],))
         history, _ = self._lookup(idx, self._history_offsets(k))  # (B, h, F) ending at t0 + k
         targets, _ = self._lookup(idx, torch.tensor(cfg.waypoint_query_times))  # (B, Q, F) at t0 + q
         pred = self.waypoint_decoder(z, history, k.to(z.device), cfg.waypoint_query_times)
         pose, grip = waypoint_losses(pred, targets, self.state_features.pose_dims)
         off_diagonal = ~torch.eye(len(weights), dtype=torch.bool, device=weights.device)
-        return {"snn_loss": weighted_snn_loss(z, weights, cfg.snn_temperature), "waypoint_pose_loss": pose,
+        return {"snn_loss": weighted_snn_loss(z_all, weights.to(z.device), cfg.snn_temperature, anchors=mine),
+                "waypoint_pose_loss": pose,
                 "waypoint_gripper_loss": grip,
                 "traj_similarity_mean": weights[off_diagonal].mean() if len(weights) > 1 else weights.mean()}
 
@@ -389,9 +401,7 @@ class HierVLAPolicy(PreTrainedPolicy):
 
 
 
-def _flush_episodes(policy_ref) -> None:
-    policy = policy_ref()
-    if policy is not None:
-        for state in list(policy._episodes.values()):
-            policy.telemetry.record(state)
-        policy._episodes.clear()
+def _flush_episodes(telemetry: EpisodeTelemetry, episodes: dict) -> None:
+    for state in list(episodes.values()):
+        telemetry.record(state)
+    episodes.clear()

@@ -129,7 +129,7 @@ class SkillCache:
 
     @classmethod
     def build_or_load(cls, policy, dataset_meta, dataset_stats) -> "SkillCache":
-        from safetensors.torch import load_file, save_file
+        from safetensors.torch import load_file
 
         if dataset_meta is None:
             raise RuntimeError("the stage-2 skill cache needs dataset_meta (lerobot-train passes it).")
@@ -138,45 +138,106 @@ class SkillCache:
         cache_dir = Path(policy.config.skill_cache_dir) if policy.config.skill_cache_dir else default_cache_dir()
         path = cache_dir / f"{key}.safetensors"
         table = policy.state_table()
-        if path.is_file():
-            data = load_file(str(path))
-            if "index" in data and torch.equal(data["index"], table.index):
-                logging.info("HierVLA skill cache hit: %s", path)
-                return cls(data["z"], data["index"], path)
-            logging.warning("skill cache %s covers other frames than this run's dataset: rebuilding", path)
-        z = compute_all_skills(policy, dataset_meta, dataset_stats, table)
+        cached = cls._load(path, table)
+        if cached is not None:
+            logging.info("HierVLA skill cache: reusing %s (%d frames)", path, len(table))
+            return cached
+        rank, world = _rank_and_world()
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp")
-        save_file({"z": z, "index": table.index.clone()}, str(tmp), metadata={"key": key})
-        os.replace(tmp, path)  # atomic: an interrupted build never leaves a half cache behind
-        logging.info("HierVLA skill cache written: %s (%d frames)", path, z.shape[0])
-        return cls(z, table.index, path)
+        # Every process computes its shard (frames rank, rank + world, ...) and writes it atomically; after
+        # a barrier the first process joins the shards into the cache file, atomically again, so nobody ever
+        # reads a half-written cache and a crash leaves only shard files that no later run trusts.
+        shard_path = path.with_name(f"{path.stem}.shard{rank}of{world}.safetensors")
+        rows, z = compute_all_skills(policy, dataset_meta, dataset_stats, table, rank, world)
+        _atomic_save({"rows": rows, "z": z}, shard_path, key)
+        _barrier(world)
+        if rank == 0:
+            z_all = torch.full((len(table), policy.config.skill_dim), float("nan"))
+            for r in range(world):
+                shard = path.with_name(f"{path.stem}.shard{r}of{world}.safetensors")
+                part = load_file(str(shard))
+                z_all[part["rows"]] = part["z"]
+                shard.unlink()
+            if torch.isnan(z_all).any():
+                raise RuntimeError("skill cache: some dataset frames were not visited; is the dataset complete?")
+            _atomic_save({"z": z_all, "index": table.index.clone()}, path, key)
+            logging.info("HierVLA skill cache written: %s (%d frames, %d process(es))", path, len(table), world)
+        _barrier(world)
+        loaded = cls._load(path, table)
+        if loaded is None:
+            raise RuntimeError(f"skill cache {path} was not written; see the first process's log.")
+        return loaded
+
+    @classmethod
+    def _load(cls, path: Path, table) -> "SkillCache | None":
+        from safetensors.torch import load_file
+
+        if not path.is_file():
+            return None
+        data = load_file(str(path))
+        if "index" in data and torch.equal(data["index"], table.index):
+            return cls(data["z"], data["index"], path)
+        logging.warning("skill cache %s covers other frames than this run's dataset: rebuilding", path)
+        return None
+
+
+def _rank_and_world() -> tuple[int, int]:
+    dist = torch.distributed
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
+def _barrier(world: int) -> None:
+    if world > 1:
+        torch.distributed.barrier()
+
+
+def _atomic_save(tensors: dict, path: Path, key: str) -> None:
+    from safetensors.torch import save_file
+
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")  # per process: two writers never share a file
+    save_file({k: v.contiguous() for k, v in tensors.items()}, str(tmp), metadata={"key": key})
+    os.replace(tmp, path)
 
 
 @torch.no_grad()
-def compute_all_skills(policy, dataset_meta, dataset_stats, table) -> Tensor:
-    """One pass of the frozen high level over every frame the state table holds, through the policy's
-    own preprocessor. Returns (N, d), row r = the table's row r."""
+def compute_all_skills(policy, dataset_meta, dataset_stats, table, rank: int = 0, world: int = 1,
+                       num_workers: int | None = None) -> tuple[Tensor, Tensor]:
+    """One pass of the frozen high level over the frames of the state table (this process's shard: every
+    `world`-th frame from `rank`), through the policy's own preprocessor and the VLM's inference dtype.
+    Returns (rows (M,) of the table, z (M, d))."""
+    import time
+
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from .processor_hiervla import make_hiervla_pre_post_processors
 
     cfg = policy.config
-    n_frames = len(table)
     dataset = LeRobotDataset(dataset_meta.repo_id, root=dataset_meta.root, episodes=table.episodes)
+    shard = torch.utils.data.Subset(dataset, range(rank, len(dataset), world))
     preprocessor, _ = make_hiervla_pre_post_processors(cfg, dataset_stats)
-    loader = torch.utils.data.DataLoader(
-        dataset, batch_size=cfg.skill_cache_batch_size, shuffle=False, num_workers=min(2, os.cpu_count() or 1)
-    )
-    z_all = torch.full((n_frames, cfg.skill_dim), float("nan"))
+    workers = min(2, os.cpu_count() or 1) if num_workers is None else num_workers
+    loader = torch.utils.data.DataLoader(shard, batch_size=cfg.skill_cache_batch_size, shuffle=False,
+                                         num_workers=workers)
+    rows, zs = [], []
     was_training = policy.high_level.training
     policy.high_level.eval()
-    logging.info("HierVLA: computing the frozen high level's z for %d frames (once)", n_frames)
+    logging.info("HierVLA skill cache: computing z for %d of %d frames (process %d of %d, %s)", len(shard),
+                 len(table), rank + 1, world, cfg.inference_dtype)
+    start, done, last_log = time.perf_counter(), 0, time.perf_counter()
     for raw in loader:
         batch = preprocessor(raw)
-        z = policy._skill(batch)
-        z_all[table.rows(batch["index"])] = z.float().cpu()
+        with policy._vlm_context():
+            z = policy._skill(batch)
+        rows.append(table.rows(batch["index"]))
+        zs.append(z.float().cpu())
+        done += len(z)
+        if time.perf_counter() - last_log > 30 or done == len(shard):
+            rate = done / max(time.perf_counter() - start, 1e-9)
+            logging.info("HierVLA skill cache: %d/%d frames, %.1f frames/s", done, len(shard), rate)
+            last_log = time.perf_counter()
     policy.high_level.train(was_training)
-    if torch.isnan(z_all).any():
-        raise RuntimeError("skill cache: some dataset frames were not visited; is the dataset complete?")
-    return z_all
+    if not zs:
+        return torch.zeros(0, dtype=torch.long), torch.zeros(0, cfg.skill_dim)
+    return torch.cat(rows), torch.cat(zs)

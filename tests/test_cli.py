@@ -111,3 +111,42 @@ def test_bad_command_line_values_reach_the_user_as_our_message(tiny_vlm, tiny_da
                       f"--policy.skill_checkpoint={missing}", f"--output_dir={tmp_path / 'c'}"])
         assert f"skill_checkpoint={missing!r}: no such file" in log, log[-3000:]
         assert "connect" not in log.lower().split("skill_checkpoint=")[-1], log[-3000:]  # no hub lookup
+
+
+def _train_log_losses(log: str) -> dict[int, float]:
+    import re
+
+    return {int(s): float(v) for s, v in re.findall(r"step:(\d+)\S* .*?\bloss:([0-9.]+)", log)}
+
+
+def _step_of(out_dir) -> int:
+    state = out_dir / "checkpoints" / "last" / "training_state" / "training_step.json"
+    return json.loads(state.read_text())["step"]
+
+
+@pytest.mark.slow
+def test_resume_of_each_stage_continues_step_optimizer_and_cache(tiny_vlm, tiny_dataset, tmp_path):
+    """N steps straight vs N/2 then `--resume=true` to N: the same step count, close losses; stage 2's
+    resumed run reuses the skill cache the first half built."""
+    cache = tmp_path / "cache"
+    s1 = None
+    for stage in ("skill", "control"):
+        extra = [f"--policy.skill_cache_dir={cache}"] + ([f"--policy.skill_checkpoint={s1}"] if s1 else [])
+        common = [BIN / "lerobot-train", "--policy.type=hiervla", f"--policy.stage={stage}",
+                  f"--policy.vlm_model_name={tiny_vlm}", *TINY_FLAGS, *extra, f"--dataset.repo_id={tiny_dataset.repo_id}",
+                  f"--dataset.root={tiny_dataset.root}", "--batch_size=8", "--log_freq=1", "--save_freq=3",
+                  "--num_workers=0", "--wandb.enable=false", "--seed=1"]
+        straight = run([*common, "--steps=6", f"--output_dir={tmp_path / stage / 'straight'}"])
+        half = tmp_path / stage / "resumed"
+        run([*common, "--steps=3", f"--output_dir={half}"])
+        assert _step_of(half) == 3
+        resumed = run([BIN / "lerobot-train", "--resume=true", "--steps=6",
+                       f"--config_path={half / 'checkpoints' / 'last' / 'pretrained_model' / 'train_config.json'}"])
+        assert _step_of(half) == _step_of(tmp_path / stage / "straight") == 6
+        a, b = _train_log_losses(straight), _train_log_losses(resumed)
+        assert set(b) == {4, 5, 6}, b  # it went on from step 3, not from 0
+        mean_a, mean_b = sum(a[s] for s in b) / 3, sum(b.values()) / 3
+        assert abs(mean_a - mean_b) < 0.3 * mean_a, (a, b)
+        if stage == "control":
+            assert "skill cache: reusing" in resumed and len(list(cache.glob("*.safetensors"))) == 1
+        s1 = tmp_path / stage / "straight" / "checkpoints" / "last" / "pretrained_model"

@@ -1,0 +1,69 @@
+"""Two training processes (gloo, CPU) under torchrun, as `lerobot-train` runs with accelerate: both stages,
+the skill cache built once by the two processes together, and the same objective as one process with the
+same global batch."""
+
+import json
+import os
+import re
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+BIN = Path(sys.executable).parent
+sys.path.insert(0, str(Path(__file__).parent))
+from test_cli import TINY_FLAGS  # noqa: E402
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _train(stage, nproc, batch, tiny_vlm, tiny_dataset, out, extra=()):
+    launcher = [BIN / "torchrun", f"--nproc_per_node={nproc}", f"--master_port={_free_port()}",
+                BIN / "lerobot-train"] if nproc > 1 else [BIN / "lerobot-train"]
+    cmd = [*launcher, "--policy.type=hiervla", f"--policy.stage={stage}", f"--policy.vlm_model_name={tiny_vlm}",
+           *TINY_FLAGS, *extra, f"--dataset.repo_id={tiny_dataset.repo_id}", f"--dataset.root={tiny_dataset.root}",
+           "--steps=12", f"--batch_size={batch}", "--log_freq=1", "--save_freq=12", "--num_workers=0",
+           "--wandb.enable=false", f"--output_dir={out}", "--seed=3"]
+    env = {**os.environ, "ACCELERATE_USE_CPU": "1", "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1"}
+    res = subprocess.run([str(c) for c in cmd], capture_output=True, text=True, timeout=600,
+                         stdin=subprocess.DEVNULL, env=env)
+    log = res.stdout + res.stderr
+    assert res.returncode == 0, log[-4000:]
+    ckpt = out / "checkpoints" / "last" / "pretrained_model"
+    assert (ckpt / "model.safetensors").is_file()
+    return ckpt, log
+
+
+def _losses(log: str, key: str) -> list[float]:
+    return [float(m) for m in re.findall(rf"{key}:([0-9.]+)", log)]
+
+
+@pytest.mark.slow
+def test_two_processes_train_both_stages_like_one(tiny_vlm, tiny_dataset, tmp_path):
+    s1, log = _train("skill", 2, 4, tiny_vlm, tiny_dataset, tmp_path / "s1_two")
+    assert "4 x 2 = 8" in log.replace(" ", " "), log[-3000:]  # LeRobot's "Effective batch size" line
+    _, log_one = _train("skill", 1, 8, tiny_vlm, tiny_dataset, tmp_path / "s1_one")
+    two, one = _losses(log, "snn_loss"), _losses(log_one, "snn_loss")
+    assert len(two) >= 10 and len(one) >= 10
+    # The SNN of each process sees the global batch: the same objective as one process at batch 8 (a
+    # per-process SNN over 4 samples would sit far lower: fewer, closer neighbours).
+    assert abs(sum(two) / len(two) - sum(one) / len(one)) < 0.25 * sum(one) / len(one), (two, one)
+
+    cache = tmp_path / "cache"
+    _, log2 = _train("control", 2, 4, tiny_vlm, tiny_dataset, tmp_path / "s2_two",
+                     [f"--policy.skill_checkpoint={s1}", f"--policy.skill_cache_dir={cache}"])
+    files = sorted(p.name for p in cache.iterdir())
+    assert len(files) == 1 and files[0].endswith(".safetensors") and "shard" not in files[0], files
+    assert "2 process(es)" in log2 and "flow_loss:" in log2
+    _, log3 = _train("control", 1, 8, tiny_vlm, tiny_dataset, tmp_path / "s2_one",
+                     [f"--policy.skill_checkpoint={s1}", f"--policy.skill_cache_dir={cache}"])
+    assert "skill cache: reusing" in log3  # the cache the two processes wrote, read by a later run
+    flow_two, flow_one = _losses(log2, "flow_loss"), _losses(log3, "flow_loss")
+    assert abs(sum(flow_two) / len(flow_two) - sum(flow_one) / len(flow_one)) < 0.25 * sum(flow_one) / len(flow_one)
+    assert json.loads((s1 / "config.json").read_text())["stage"] == "skill"
