@@ -58,6 +58,17 @@ def test_train_both_stages_then_eval_on_libero(tiny_vlm, tiny_dataset, tmp_path)
     assert episode["vlm_calls"] == 3  # ceil(10 / skill_horizon=4)
     assert episode["low_level_calls"] == 10  # n_action_steps = 1
 
+    # Two LIBERO tasks in parallel threads sharing one policy object, then one after the other: each task
+    # is its own episode with its own counters (a shared episode state would merge them into one).
+    for parallel in (2, 1):
+        stats = tmp_path / f"stats_{parallel}.json"
+        run([BIN / "lerobot-eval", f"--config_path={CONFIGS_DIR / 'hiervla_libero_eval.json'}",
+             f"--policy.path={s2}", "--policy.device=cpu", "--env.task_ids=[0,1]", "--env.episode_length=23",
+             f"--env.max_parallel_tasks={parallel}", "--eval.n_episodes=1", f"--output_dir={tmp_path / f'eval_{parallel}'}"],
+            env={"HIERVLA_STATS_PATH": str(stats)})
+        episodes = json.loads(stats.read_text())["episodes"]
+        assert [(e["steps"], e["vlm_calls"], e["low_level_calls"]) for e in episodes] == [(23, 6, 23)] * 2, episodes
+
 
 def test_push_to_hub_uploads_weights_config_and_card(tiny_vlm, tiny_dataset, tmp_path, monkeypatch):
     """The hub is unreachable here: capture what LeRobot's push would upload instead of sending it."""
