@@ -128,7 +128,7 @@ class SkillCache:
         return self.z[table.rows(index)]
 
     @classmethod
-    def build_or_load(cls, policy, dataset_meta, dataset_stats) -> "SkillCache":
+    def build_or_load(cls, policy, dataset_meta, dataset_stats, num_workers: int | None = None) -> "SkillCache":
         from safetensors.torch import load_file
 
         if dataset_meta is None:
@@ -148,7 +148,7 @@ class SkillCache:
         # a barrier the first process joins the shards into the cache file, atomically again, so nobody ever
         # reads a half-written cache and a crash leaves only shard files that no later run trusts.
         shard_path = path.with_name(f"{path.stem}.shard{rank}of{world}.safetensors")
-        rows, z = compute_all_skills(policy, dataset_meta, dataset_stats, table, rank, world)
+        rows, z = compute_all_skills(policy, dataset_meta, dataset_stats, table, rank, world, num_workers)
         _atomic_save({"rows": rows, "z": z}, shard_path, key)
         _barrier(world)
         if rank == 0:

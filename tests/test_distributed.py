@@ -67,3 +67,29 @@ def test_two_processes_train_both_stages_like_one(tiny_vlm, tiny_dataset, tmp_pa
     flow_two, flow_one = _losses(log2, "flow_loss"), _losses(log3, "flow_loss")
     assert abs(sum(flow_two) / len(flow_two) - sum(flow_one) / len(flow_one)) < 0.25 * sum(flow_one) / len(flow_one)
     assert json.loads((s1 / "config.json").read_text())["stage"] == "skill"
+
+
+@pytest.mark.slow
+def test_skill_cache_command_builds_in_two_processes_and_training_reuses_it(tiny_vlm, tiny_dataset,
+                                                                            stage1_checkpoint, tmp_path):
+    cache = tmp_path / "cache"
+    cmd = [BIN / "torchrun", "--nproc_per_node=2", f"--master_port={_free_port()}", BIN / "hiervla-skill-cache",
+           f"--policy.skill_checkpoint={stage1_checkpoint}", f"--dataset.repo_id={tiny_dataset.repo_id}",
+           f"--dataset.root={tiny_dataset.root}", f"--policy.skill_cache_dir={cache}", "--num_workers=0"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1"}
+    res = subprocess.run([str(c) for c in cmd], capture_output=True, text=True, timeout=600,
+                         stdin=subprocess.DEVNULL, env=env)
+    assert res.returncode == 0, (res.stdout + res.stderr)[-4000:]
+    info = json.loads(res.stdout.strip().splitlines()[-1])
+    assert info["frames"] == tiny_dataset.num_frames and not info["reused"] and info["frames_per_s"] > 0
+    assert [p.name for p in cache.iterdir()] == [Path(info["path"]).name]  # no shard left behind
+    assert "frames/s" in res.stderr and "2 process(es)" in res.stderr
+    same_as_fixture = ["--policy.eef_history_length=3", "--policy.waypoint_hidden_dim=32", "--policy.waypoint_layers=2"]
+    _, log = _train("control", 1, 8, tiny_vlm, tiny_dataset, tmp_path / "s2",
+                    [f"--policy.skill_checkpoint={stage1_checkpoint}", f"--policy.skill_cache_dir={cache}",
+                     *same_as_fixture])
+    assert f"skill cache: reusing {info['path']}" in log
+    bad = subprocess.run([str(BIN / "hiervla-skill-cache"), "--policy.skill_checkpoint=/nonexistent/ckpt",
+                          f"--dataset.repo_id={tiny_dataset.repo_id}", f"--dataset.root={tiny_dataset.root}"],
+                         capture_output=True, text=True, timeout=300, stdin=subprocess.DEVNULL, env=env)
+    assert bad.returncode == 2 and "no such file" in bad.stderr
