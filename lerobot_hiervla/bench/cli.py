@@ -58,7 +58,7 @@ def _get(d: dict, *path, default=None):
 
 
 def compute_ratios(res: dict) -> dict:
-    """The issue's three ratios (+ mean-based companions). Missing inputs give None, never a made-up number."""
+    """The three target ratios (+ mean-based companions). Missing inputs give None, never a made-up number."""
     pol = res["policies"]
     smol_step = _get(pol, "smolvla", "inference", "n_action_steps=1")
     hier_step = _get(pol, "hiervla", "inference", "H=10,n_action_steps=1")

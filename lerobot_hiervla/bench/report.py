@@ -5,8 +5,8 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-# Written before the fast paths were measured (issue 4 asks for the prediction first). Reasoning, from the
-# probe numbers in the issue (2 threads, fp32): SmolVLM2-500M forward with 2 images @512 ~ 2.3 s; the low
+# Written before the fast paths were measured (predictions first, then measurements). Reasoning, from the
+# probe numbers measured on the development CPU (2 threads, fp32): SmolVLM2-500M forward with 2 images @512 ~ 2.3 s; the low
 # level (ResNet-18 @128 + 10 Euler steps of a 4-layer 256-d transformer) ~ 26 ms.
 PREDICTIONS = {
     "skill_cache_stage2": "stage 2 without the cache runs the frozen VLM on every sample (~1.5-2.3 s each, no "
@@ -102,7 +102,7 @@ def markdown_report(res: dict, plot_path: str | None = None, doc_path: str | Non
             out.append(f"| {pol.get('name', name)} | {var} | {_f(t['samples_per_s'])} | {_f(t['step_median_s'])} "
                        f"| {_f(t['step_p90_s'])} | {t.get('trainable_params_m')} | {_f(t.get('rss_peak_mb'), 5)} |")
     r = res.get("ratios", {})
-    out += ["", "## Ratios (the issue's targets)", "", "| ratio | value | target | met | statistic |",
+    out += ["", "## Ratios and their targets", "", "| ratio | value | target | met | statistic |",
             "|---|---:|---|---|---|"]
     for k, stat in (r.get("statistics") or {}).items():
         tgt = (r.get("targets") or {}).get(k, "")

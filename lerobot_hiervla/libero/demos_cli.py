@@ -265,7 +265,7 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     # Stop cleanly on Ctrl-C, on `kill -INT` of a background run (whose shell ignored SIGINT) and on
-    # SIGTERM (a session or job ending): saved episodes stay, a rerun resumes.
+    # SIGTERM (a job or machine shutting down): saved episodes stay, a rerun resumes.
     signal.signal(signal.SIGINT, _interrupt)
     signal.signal(signal.SIGTERM, _interrupt)
     try:
