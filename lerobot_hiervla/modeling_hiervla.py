@@ -125,6 +125,24 @@ class HierVLAPolicy(PreTrainedPolicy):
             pretrained_name_or_path, config=config, strict=strict, _weights_from_checkpoint=True, **kwargs
         )
 
+    def _save_pretrained(self, save_directory, state_dict=None) -> None:
+        """LeRobot's save, written to a scratch folder first and moved in file by file (each move atomic):
+        a save cut short leaves no truncated weights or config, and a strict load of a folder missing
+        either fails instead of loading."""
+        import os
+        import shutil
+        from pathlib import Path
+
+        save_directory = Path(save_directory)
+        save_directory.mkdir(parents=True, exist_ok=True)
+        scratch = save_directory.parent / f".{save_directory.name}.{os.getpid()}.partial"
+        shutil.rmtree(scratch, ignore_errors=True)
+        scratch.mkdir()
+        super()._save_pretrained(scratch, state_dict=state_dict)
+        for f in sorted(scratch.iterdir(), key=lambda f: f.suffix == ".json"):  # weights first, config last
+            os.replace(f, save_directory / f.name)
+        scratch.rmdir()
+
     def generate_model_card(self, *args, **kwargs):
         """LeRobot's card plus what a user of this policy needs: install, both stages, LIBERO eval."""
         from .model_card import hiervla_card_section

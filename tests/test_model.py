@@ -233,6 +233,33 @@ def test_save_load_is_bit_exact_and_strict(tiny_vlm, tiny_dataset, tmp_path):
         HierVLAPolicy.from_pretrained(tmp_path / "ckpt")
 
 
+def test_a_save_cut_short_never_loads_as_a_valid_checkpoint(tiny_vlm, tiny_dataset, tmp_path, monkeypatch):
+    from lerobot.policies import pretrained
+
+    from lerobot_hiervla.modeling_hiervla import HierVLAPolicy
+
+    policy = make_tiny_policy(tiny_config(tiny_vlm), tiny_dataset)
+
+    def killed_mid_write(model, filename):
+        with open(filename, "wb") as f:
+            f.write(b"\x00" * 100)  # the first bytes of the weights, then the process dies
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(pretrained, "save_model_as_safetensor", killed_mid_write)
+    with pytest.raises(KeyboardInterrupt):
+        policy.save_pretrained(tmp_path / "ckpt")
+    assert not (tmp_path / "ckpt" / "model.safetensors").exists()  # the truncated file never got there
+    with pytest.raises(Exception):
+        HierVLAPolicy.from_pretrained(tmp_path / "ckpt")
+    (tmp_path / "torn").mkdir()
+    monkeypatch.undo()
+    policy.save_pretrained(tmp_path / "torn")
+    data = (tmp_path / "torn" / "model.safetensors").read_bytes()
+    (tmp_path / "torn" / "model.safetensors").write_bytes(data[: len(data) // 2])  # torn by something else
+    with pytest.raises(Exception, match="(?i)safetensor|header|incomplete|deserializ"):
+        HierVLAPolicy.from_pretrained(tmp_path / "torn")
+
+
 def test_model_card_tells_how_to_use(tiny_vlm, tiny_dataset, monkeypatch):
     from huggingface_hub import ModelCard
 
