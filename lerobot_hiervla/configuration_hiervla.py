@@ -121,6 +121,11 @@ class HierVLAConfig(PreTrainedConfig):
     inference_dtype: str = "float32"  # "bfloat16" runs the VLM in bf16 at inference (CPU AMX / GPU)
     compile_low_level: bool = False  # torch.compile the low level's denoiser (GPU; CUDA graphs via mode)
     compile_mode: str = "reduce-overhead"
+    # Asynchronous skills: K > 0 starts the next horizon's VLM query in a background thread K steps before
+    # the horizon ends, on that step's observation, so the control loop does not stall on the VLM at the
+    # boundary (it waits only if the query has not finished). 0 = the paper's schedule (query at the
+    # boundary, on the boundary's observation). Acting on a skill computed K steps early is a trade-off.
+    skill_prefetch_steps: int = 0
 
     # ---------------------------------------------------------------- optimisation presets per stage
     optimizer_lr: float | None = None  # None = the stage's preset below
@@ -248,6 +253,11 @@ class HierVLAConfig(PreTrainedConfig):
         )
         need(self.eef_pose_dims >= 1, f"eef_pose_dims={self.eef_pose_dims} must be >= 1.")
         need(self.skill_cache_batch_size >= 1, "skill_cache_batch_size must be >= 1.")
+        need(
+            0 <= self.skill_prefetch_steps < self.skill_horizon,
+            f"skill_prefetch_steps={self.skill_prefetch_steps} must be in 0..skill_horizon-1="
+            f"{self.skill_horizon - 1} (0 = query the VLM at the horizon boundary).",
+        )
 
     # ---------------------------------------------------------------- LeRobot hooks
     def validate_features(self) -> None:

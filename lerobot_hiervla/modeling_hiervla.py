@@ -101,8 +101,8 @@ class HierVLAPolicy(PreTrainedPolicy):
             # before an episode, so its last one ends here); the hook holds these two, not the policy
             atexit.register(_flush_episodes, self.telemetry, self._episodes)
 
-    def __getstate__(self):  # a lock cannot be copied; a copy gets its own
-        return {k: v for k, v in self.__dict__.items() if k != "_counter_lock"}
+    def __getstate__(self):  # a lock or a thread pool cannot be copied; a copy gets its own
+        return {k: v for k, v in self.__dict__.items() if k not in ("_counter_lock", "_prefetcher")}
 
     def __setstate__(self, state):
         super().__setstate__(state)
@@ -156,9 +156,12 @@ class HierVLAPolicy(PreTrainedPolicy):
         return [p for p in self.parameters() if p.requires_grad]
 
     def reset(self):
-        """Start a new episode (of the calling thread): forget its skill, step counter, queue and history."""
+        """Start a new episode (of the calling thread): forget its skill, step counter, queue and history;
+        a skill query still running in the background for it is discarded."""
         finished = self._episodes.pop(threading.get_ident(), None)
         if finished is not None:
+            if finished.pending is not None:
+                finished.pending.cancel()  # not started: never runs; running: its result is dropped
             self.telemetry.record(finished)
 
     @property
@@ -342,10 +345,22 @@ class HierVLAPolicy(PreTrainedPolicy):
         return nullcontext()
 
     def _query_skill(self, batch) -> Tensor:
-        with self._vlm_context():
-            z = self._skill(batch)
+        z = self._compute_skill(batch)
         self._count("vlm_calls")
-        return z.float()
+        return z
+
+    def _compute_skill(self, batch) -> Tensor:
+        with torch.inference_mode(), self._vlm_context():
+            return self._skill(batch).float()
+
+    def _prefetch_skill(self, batch) -> None:
+        """Start the next horizon's skill query in the background thread, on a copy of this observation."""
+        if getattr(self, "_prefetcher", None) is None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._prefetcher = ThreadPoolExecutor(max_workers=1, thread_name_prefix="hiervla-skill")
+        obs = {k: (v.clone() if torch.is_tensor(v) else v) for k, v in batch.items()}
+        self.episode.pending = self._prefetcher.submit(self._compute_skill, obs)
 
     def _denoiser(self):
         if self.config.compile_low_level and self._compiled_denoiser is None:
@@ -386,10 +401,18 @@ class HierVLAPolicy(PreTrainedPolicy):
         """Record the state, query the VLM at a horizon start; returns k (step within the horizon)."""
         self._record_state(batch[OBS_STATE])
         episode = self.episode
-        k = episode.step % self.config.skill_horizon
+        horizon, prefetch = self.config.skill_horizon, self.config.skill_prefetch_steps
+        k = episode.step % horizon
         if k == 0:
-            episode.z = self._query_skill(batch)
+            if episode.pending is not None:  # prefetched K steps ago; waits only if it is still running
+                pending, episode.pending = episode.pending, None
+                episode.z = pending.result()  # an error in the background is raised here, in the caller
+                self._count("vlm_calls")
+            else:
+                episode.z = self._query_skill(batch)
             episode.queue.clear()  # a new skill: actions planned for the old one are dropped
+        if prefetch and k == horizon - prefetch:
+            self._prefetch_skill(batch)
         return k
 
     @torch.inference_mode()

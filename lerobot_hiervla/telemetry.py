@@ -42,6 +42,7 @@ class EpisodeState:
     queue: deque = field(default_factory=deque)  # queued actions, each (B, A)
     history: deque = field(init=False)  # recent state features, each (B, F), oldest first
     noise: object = None  # torch.Generator of this episode's flow-matching noise
+    pending: object = None  # concurrent.futures.Future of the next horizon's skill (skill prefetch)
     latencies: list = field(default_factory=list)
     vlm_calls: int = 0
     low_level_calls: int = 0

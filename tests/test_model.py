@@ -377,3 +377,56 @@ def test_parallel_episodes_in_threads_match_sequential_ones(tiny_vlm, tiny_datas
     for ep in sequential + policy.telemetry.episodes:
         assert (ep["steps"], ep["vlm_calls"], ep["low_level_calls"]) == (13, 4, 7)  # ceil(13/4); 2+2+2+1 calls
     assert policy.vlm_calls == 16 and policy.low_level_calls == 28  # 4 episodes in all
+
+
+def test_skill_prefetch_keeps_the_counters_uses_the_early_observation_and_is_discarded_on_reset(
+        tiny_vlm, tiny_dataset):
+    """skill_prefetch_steps=K: the next horizon's skill is computed in the background on the observation of
+    step H - K; the episode still makes ceil(T / H) VLM calls; reset() drops a pending query; batch 2."""
+    cfg = tiny_config(tiny_vlm, skill_horizon=4, skill_prefetch_steps=1)
+    policy = make_tiny_policy(cfg, tiny_dataset).eval()
+    frames = [[i, 60 + i] for i in range(13)]  # a batch of 2 envs, a new observation every step
+    seen = []
+    original = policy._compute_skill
+    policy._compute_skill = lambda batch: (seen.append(batch["observation.state"].clone()), original(batch))[1]
+    policy.reset_counters()
+    policy.reset()
+    used = []
+    for t, f in enumerate(frames):
+        obs = _obs(cfg, tiny_dataset, f)
+        policy.select_action(obs)
+        if t % 4 == 0:
+            used.append(policy.episode.z.clone())
+    assert policy.vlm_calls == math.ceil(13 / 4)
+    # queries: step 0 (synchronous), then steps 3, 7, 11 (= H - K of each horizon) for the next horizon
+    expected_states = [_obs(cfg, tiny_dataset, frames[t])["observation.state"] for t in (0, 3, 7, 11)]
+    assert len(seen) == 4
+    for got, want in zip(seen, expected_states, strict=True):
+        torch.testing.assert_close(got, want)
+    with torch.no_grad():  # the skill used from step 4 on is the one of step 3's observation
+        torch.testing.assert_close(used[1], policy._skill(_obs(cfg, tiny_dataset, frames[3])), atol=1e-5, rtol=1e-4)
+    for _ in range(3):  # steps 13..15: step 15 = H - K starts a query for a horizon that never comes
+        policy.select_action(_obs(cfg, tiny_dataset, frames[-1]))
+    pending = policy.episode.pending
+    assert pending is not None and policy.vlm_calls == 4
+    policy.reset()
+    if not pending.cancelled():
+        pending.result()  # it finished in the background; its result is dropped
+    policy.select_action(_obs(cfg, tiny_dataset, [100, 110]))
+    fresh = _obs(cfg, tiny_dataset, [100, 110])["observation.state"]
+    assert torch.equal(seen[-1], fresh)  # the new episode's first skill comes from its own observation
+    assert policy.vlm_calls == 5  # the dropped query is not counted
+
+
+def test_an_error_in_the_background_skill_query_surfaces_in_the_caller(tiny_vlm, tiny_dataset):
+    cfg = tiny_config(tiny_vlm, skill_horizon=4, skill_prefetch_steps=2)
+    policy = make_tiny_policy(cfg, tiny_dataset).eval()
+    obs = _obs(cfg, tiny_dataset, [0])
+    policy.reset()
+    policy.select_action(obs)  # step 0: synchronous
+    policy._skill = lambda batch: (_ for _ in ()).throw(RuntimeError("VLM exploded"))
+    policy.select_action(obs)
+    policy.select_action(obs)  # step 2 = H - K: the background query starts (and fails)
+    policy.select_action(obs)
+    with pytest.raises(RuntimeError, match="VLM exploded"):
+        policy.select_action(obs)  # step 4: the boundary collects it
