@@ -64,7 +64,8 @@ def train(stage: str, out: Path, vlm: Path, data: Path, steps: int, extra: list[
 
 def last_train_line(log: Path) -> str:
     lines = [ln for ln in log.read_text().splitlines() if " step:" in ln and "loss:" in ln]
-    return lines[-1].split("ot_train.py:")[-1].strip() if lines else "(no step logged)"
+    # LeRobot's log lines read "... lerobot_train.py:641 step:40 ..."; keep what follows the line number
+    return lines[-1].split("ot_train.py:")[-1].split(" ", 1)[-1].strip() if lines else "(no step logged)"
 
 
 def main(argv: list[str] | None = None) -> int:
