@@ -72,7 +72,7 @@ class HierVLAConfig(PreTrainedConfig):
     skill_encoder_dim: int = 512  # width of the skill encoder's attention pooling / MLP
     skill_encoder_heads: int = 8
     # Control steps per VLM query (the skill horizon). 10 = 0.5 s at 20 Hz: one VLM call per action chunk,
-    # which is the rate a monolithic VLA with chunk 10 pays, and the floor the issue benchmarks against.
+    # which is the rate a monolithic VLA with chunk 10 pays, and the floor `hiervla-bench` measures against.
     skill_horizon: int = 10
     # Query times (control steps from the horizon start) of the waypoints; None = [midpoint, endpoint].
     waypoint_query_times: list[int] | None = None

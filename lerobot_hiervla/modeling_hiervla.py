@@ -180,7 +180,8 @@ class HierVLAPolicy(PreTrainedPolicy):
     def _count(self, name: str) -> None:
         with self._counter_lock:
             setattr(self, name, getattr(self, name) + 1)
-        setattr(self.episode, name, getattr(self.episode, name) + 1)
+        episode = self.episode
+        setattr(episode, name, getattr(episode, name) + 1)
 
     # ------------------------------------------------------------------ input checks
     def _check_batch(self, batch: dict, training: bool) -> None:
@@ -248,8 +249,8 @@ class HierVLAPolicy(PreTrainedPolicy):
         state (the table clamps), so a resting sample resembles other resting samples, not moving ones.
         """
         horizon = self.config.skill_horizon
-        future, _ = self._lookup(index, torch.arange(1, horizon + 1))  # (B, H, F)
-        current, _ = self._lookup(index, torch.zeros(1, dtype=torch.long))  # (B, 1, F)
+        states, _ = self._lookup(index, torch.arange(0, horizon + 1))  # (B, 1 + H, F): now, then the future
+        current, future = states[:, :1], states[:, 1:]
         if self._displacement_scale is None:  # training-only statistic of this run's data
             self._displacement_scale = self.state_table().displacement_rms(
                 self.state_features, horizon, DISPLACEMENT_FLOOR)
@@ -369,12 +370,12 @@ class HierVLAPolicy(PreTrainedPolicy):
 
     def _low_level_chunk(self, batch, k: int) -> Tensor:
         """One low-level call at step k of the horizon. Returns (B, chunk, A) normalised actions."""
-        history = torch.stack(list(self.episode.history), dim=1)  # (B, h, F) state features, oldest first
+        episode = self.episode
+        history = torch.stack(list(episode.history), dim=1)  # (B, h, F) state features, oldest first
         state = history[:, -1]  # (B, F): the current step's
         k_t = torch.full((state.shape[0],), k, dtype=torch.long, device=state.device)
-        waypoints = self.waypoint_decoder(self.episode.z, history, k_t, self.config.waypoint_query_times)
+        waypoints = self.waypoint_decoder(episode.z, history, k_t, self.config.waypoint_query_times)
         cond = self.low_level.condition(batch[self.config.wrist_camera_key], state, k_t, waypoints)
-        episode = self.episode
         if episode.noise is None:  # seeded by the run's seed and the episode's first state: the same
             # actions whether tasks run one after another or in parallel threads
             seed = (torch.initial_seed() * 1_000_003 + zlib.crc32(history[:, 0].cpu().numpy().tobytes())) % 2**63

@@ -80,7 +80,6 @@ def load_skill_checkpoint(policy, path_or_repo: str) -> None:
         module = getattr(policy, prefix.rstrip("."))
         sub = {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)}
         module.load_state_dict(sub, strict=True)  # raises on any missing / unexpected / mis-shaped key
-    policy.skill_checkpoint_folder = folder
 
 
 def _file_digest(path: Path, h) -> None:
