@@ -17,6 +17,22 @@ sys.path.insert(0, str(Path(__file__).parent))
 from test_cli import TINY_FLAGS  # noqa: E402
 
 
+def _run_group(cmd, env, timeout: int) -> subprocess.CompletedProcess:
+    """Run a launcher in its own process group; on a timeout kill the whole group, so a hung worker rank
+    (torchrun's children) never outlives the test."""
+    import signal
+
+    proc = subprocess.Popen([str(c) for c in cmd], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            stdin=subprocess.DEVNULL, env=env, start_new_session=True)
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.communicate()
+        raise
+    return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -31,8 +47,7 @@ def _train(stage, nproc, batch, tiny_vlm, tiny_dataset, out, extra=()):
            "--steps=12", f"--batch_size={batch}", "--log_freq=1", "--save_freq=12", "--num_workers=0",
            "--wandb.enable=false", f"--output_dir={out}", "--seed=3"]
     env = {**os.environ, "ACCELERATE_USE_CPU": "1", "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1"}
-    res = subprocess.run([str(c) for c in cmd], capture_output=True, text=True, timeout=600,
-                         stdin=subprocess.DEVNULL, env=env)
+    res = _run_group(cmd, env, timeout=600)
     log = res.stdout + res.stderr
     assert res.returncode == 0, log[-4000:]
     ckpt = out / "checkpoints" / "last" / "pretrained_model"
@@ -77,8 +92,7 @@ def test_skill_cache_command_builds_in_two_processes_and_training_reuses_it(tiny
            f"--policy.skill_checkpoint={stage1_checkpoint}", f"--dataset.repo_id={tiny_dataset.repo_id}",
            f"--dataset.root={tiny_dataset.root}", f"--policy.skill_cache_dir={cache}", "--num_workers=0"]
     env = {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1"}
-    res = subprocess.run([str(c) for c in cmd], capture_output=True, text=True, timeout=600,
-                         stdin=subprocess.DEVNULL, env=env)
+    res = _run_group(cmd, env, timeout=600)
     assert res.returncode == 0, (res.stdout + res.stderr)[-4000:]
     info = json.loads(res.stdout.strip().splitlines()[-1])
     assert info["frames"] == tiny_dataset.num_frames and not info["reused"] and info["frames_per_s"] > 0
