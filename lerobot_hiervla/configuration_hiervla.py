@@ -98,6 +98,10 @@ class HierVLAConfig(PreTrainedConfig):
     low_level_layers: int = 4
     low_level_heads: int = 4
     low_level_dropout: float = 0.0
+    # "full": every denoiser token attends to every token. "prefix": the conditioning tokens (wrist,
+    # state, k, waypoints) attend only among themselves, so their keys/values are computed once per
+    # low-level call instead of once per Euler step (the action tokens still see everything).
+    low_level_attention: str = "full"
     num_denoise_steps: int = 10  # Euler steps at inference (paper: 10)
     # Beta(1.5, 1.0) timestep sampling over [0.001, 1], the openpi/SmolVLA convention.
     time_sampling_beta_alpha: float = 1.5
@@ -228,6 +232,8 @@ class HierVLAConfig(PreTrainedConfig):
             f"low_level_dim={self.low_level_dim} must be even and divisible by low_level_heads="
             f"{self.low_level_heads}.",
         )
+        need(self.low_level_attention in ("full", "prefix"),
+             f"low_level_attention={self.low_level_attention!r}; expected 'full' or 'prefix'.")
         need(self.snn_temperature > 0, f"snn_temperature={self.snn_temperature} must be > 0.")
         need(
             self.traj_similarity_bandwidth > 0,

@@ -71,10 +71,21 @@ class WristEncoder(nn.Module):
 
 
 class FlowDenoiser(nn.Module):
-    """Transformer over [conditioning tokens | noisy action tokens] -> velocity of each action."""
+    """Transformer over [conditioning tokens | flow-time token | noisy action tokens] -> velocity of each action.
 
-    def __init__(self, action_dim: int, chunk: int, dim: int, layers: int, heads: int, dropout: float):
+    attention "full": every token attends to every token, so the conditioning tokens' hidden states change
+    with the noisy actions and the whole sequence is recomputed in each Euler step.
+    attention "prefix": the conditioning tokens attend only among themselves (the flow-time and action tokens
+    still see everything). Their hidden states, hence their keys and values in every layer, no longer depend
+    on the actions: `prefix_cache` computes them once per low-level call and `forward_cached` runs each Euler
+    step over the 1 + T suffix tokens alone, giving the same velocities as `forward` (within float rounding).
+    """
+
+    def __init__(self, action_dim: int, chunk: int, dim: int, layers: int, heads: int, dropout: float,
+                 attention: str = "full"):
         super().__init__()
+        if attention not in ("full", "prefix"):
+            raise ValueError(f"attention={attention!r}; expected 'full' or 'prefix'.")
         self.action_in = nn.Linear(action_dim, dim)
         self.action_pos = nn.Parameter(torch.randn(1, chunk, dim) * 0.02)
         self.flow_time = nn.Sequential(nn.Linear(dim, dim), nn.SiLU(), nn.Linear(dim, dim))
@@ -82,7 +93,13 @@ class FlowDenoiser(nn.Module):
         self.blocks = nn.TransformerEncoder(layer, layers, enable_nested_tensor=False)
         self.norm = nn.LayerNorm(dim)
         self.action_out = nn.Linear(dim, action_dim)
-        self.dim = dim
+        self.dim, self.heads, self.attention = dim, heads, attention
+
+    def _suffix(self, x_t: Tensor, t: Tensor, dtype: torch.dtype) -> Tensor:
+        """[flow-time token | action tokens] (B, 1 + T, D)."""
+        t_emb = create_sinusoidal_pos_embedding(t, self.dim, min_period=4e-3, max_period=4.0, device=t.device)
+        t_tok = self.flow_time(t_emb.to(dtype))[:, None]  # (B, 1, D)
+        return torch.cat([t_tok, self.action_in(x_t) + self.action_pos], dim=1)  # (B, 1 + T, D)
 
     def forward(self, cond: Tensor, x_t: Tensor, t: Tensor, action_is_pad: Tensor | None = None) -> Tensor:
         """cond (B, C, D), x_t (B, T, A), t (B,) -> velocity (B, T, A).
@@ -90,15 +107,51 @@ class FlowDenoiser(nn.Module):
         action_is_pad (B, T): steps past an episode's end are hidden from attention, so what the dataset
         put there cannot leak into the real steps' predictions.
         """
-        t_emb = create_sinusoidal_pos_embedding(t, self.dim, min_period=4e-3, max_period=4.0, device=t.device)
-        t_tok = self.flow_time(t_emb.to(cond.dtype))[:, None]  # (B, 1, D)
-        act = self.action_in(x_t) + self.action_pos  # (B, T, D)
+        n_cond = cond.shape[1]
+        tokens = torch.cat([cond, self._suffix(x_t, t, cond.dtype)], dim=1)  # (B, C + 1 + T, D)
         mask = None
         if action_is_pad is not None:
-            visible = torch.zeros(cond.shape[0], cond.shape[1] + 1, dtype=torch.bool, device=cond.device)
+            visible = torch.zeros(cond.shape[0], n_cond + 1, dtype=torch.bool, device=cond.device)
             mask = torch.cat([visible, action_is_pad.bool()], dim=1)  # (B, C + 1 + T), True = hidden
-        h = self.blocks(torch.cat([cond, t_tok, act], dim=1), src_key_padding_mask=mask)  # (B, C + 1 + T, D)
+        causal = None
+        if self.attention == "prefix":  # (L, L), True = hidden: conditioning rows never see the suffix
+            causal = torch.zeros(tokens.shape[1], tokens.shape[1], dtype=torch.bool, device=cond.device)
+            causal[:n_cond, n_cond:] = True
+        h = self.blocks(tokens, mask=causal, src_key_padding_mask=mask)  # (B, C + 1 + T, D)
         return self.action_out(self.norm(h[:, -x_t.shape[1]:]))
+
+    def _heads(self, x: Tensor) -> Tensor:
+        """(B, L, D) -> (B, heads, L, D / heads)."""
+        return x.unflatten(-1, (self.heads, -1)).transpose(1, 2)
+
+    def prefix_cache(self, cond: Tensor) -> list[tuple[Tensor, Tensor]]:
+        """Keys and values of the conditioning tokens in every layer, each (B, heads, C, D / heads)."""
+        if self.attention != "prefix":
+            raise RuntimeError("prefix_cache needs attention='prefix': with full attention the conditioning "
+                               "tokens' hidden states depend on the noisy actions.")
+        cache, h = [], cond
+        layers = self.blocks.layers
+        for i, layer in enumerate(layers):
+            attn = layer.self_attn
+            _, k, v = nn.functional.linear(layer.norm1(h), attn.in_proj_weight, attn.in_proj_bias).chunk(3, dim=-1)
+            cache.append((self._heads(k), self._heads(v)))
+            if i + 1 < len(layers):  # the conditioning tokens see only themselves: the stock layer on them alone
+                h = layer(h)  # (B, C, D)
+        return cache
+
+    def forward_cached(self, cache: list[tuple[Tensor, Tensor]], x_t: Tensor, t: Tensor) -> Tensor:
+        """One Euler step over the suffix tokens, attending to the cached conditioning. -> (B, T, A)."""
+        s = self._suffix(x_t, t, cache[0][0].dtype)  # (B, 1 + T, D)
+        for layer, (k_cond, v_cond) in zip(self.blocks.layers, cache):
+            attn = layer.self_attn
+            q, k, v = nn.functional.linear(layer.norm1(s), attn.in_proj_weight, attn.in_proj_bias).chunk(3, dim=-1)
+            k = torch.cat([k_cond, self._heads(k)], dim=2)  # (B, heads, C + 1 + T, D / heads)
+            v = torch.cat([v_cond, self._heads(v)], dim=2)
+            a = nn.functional.scaled_dot_product_attention(self._heads(q), k, v)  # (B, heads, 1 + T, D / heads)
+            s = s + layer.dropout1(attn.out_proj(a.transpose(1, 2).flatten(2)))  # (B, 1 + T, D)
+            x = layer.norm2(s)
+            s = s + layer.dropout2(layer.linear2(layer.dropout(layer.activation(layer.linear1(x)))))
+        return self.action_out(self.norm(s[:, 1:]))
 
 
 class LowLevelPolicy(nn.Module):
@@ -115,7 +168,8 @@ class LowLevelPolicy(nn.Module):
         self.waypoint_in = nn.Linear(state_dim + TIME_EMB_DIM, d)
         self.query_id = nn.Parameter(torch.randn(1, self.n_queries, d) * 0.02)
         self.denoiser = FlowDenoiser(
-            action_dim, config.chunk_size, d, config.low_level_layers, config.low_level_heads, config.low_level_dropout
+            action_dim, config.chunk_size, d, config.low_level_layers, config.low_level_heads, config.low_level_dropout,
+            config.low_level_attention,
         )
         self.chunk = config.chunk_size
         self.action_dim = action_dim
@@ -148,9 +202,16 @@ class LowLevelPolicy(nn.Module):
         x_t = t[:, None, None] * noise + (1 - t[:, None, None]) * actions
         return self.denoiser(cond, x_t, t, action_is_pad), noise - actions
 
-    def sample(self, cond: Tensor, noise: Tensor | None = None, denoiser: nn.Module | None = None) -> Tensor:
-        """Euler-integrate from noise to an action chunk (B, T, A). `denoiser`: e.g. a compiled copy."""
+    def sample(self, cond: Tensor, noise: Tensor | None = None, denoiser=None) -> Tensor:
+        """Euler-integrate from noise to an action chunk (B, T, A). `denoiser`: a compiled copy of the denoiser
+        (full attention) or of its `forward_cached` (prefix attention)."""
         if noise is None:
             noise = sample_noise((cond.shape[0], self.chunk, self.action_dim), cond.device)
-        net = denoiser or self.denoiser
-        return euler_integrate(lambda x, t: net(cond, x, t), noise.to(cond.dtype), self.config.num_denoise_steps)
+        if self.denoiser.attention == "prefix":
+            cache = self.denoiser.prefix_cache(cond)  # once per call, shared by every Euler step
+            step = denoiser or self.denoiser.forward_cached
+            velocity = lambda x, t: step(cache, x, t)  # noqa: E731
+        else:
+            net = denoiser or self.denoiser
+            velocity = lambda x, t: net(cond, x, t)  # noqa: E731
+        return euler_integrate(velocity, noise.to(cond.dtype), self.config.num_denoise_steps)

@@ -47,7 +47,7 @@ from .losses import (
     weighted_snn_loss,
 )
 from .low_level import LowLevelPolicy
-from .skill_cache import SkillCache, load_skill_checkpoint
+from .skill_cache import SkillCache, load_skill_checkpoint, stop_decoding_side_camera
 from .state_features import StateFeatures
 from .telemetry import EpisodeState, EpisodeTelemetry
 from .waypoint_decoder import WaypointDecoder
@@ -92,6 +92,8 @@ class HierVLAPolicy(PreTrainedPolicy):
             if not _weights_from_checkpoint:
                 load_skill_checkpoint(self, config.skill_checkpoint)
             self.high_level.freeze_all()
+            if dataset_meta is not None and config.use_skill_cache:
+                stop_decoding_side_camera(dataset_meta, config.side_camera_key)
         self._compiled_denoiser = None
         self.telemetry = EpisodeTelemetry()
         self._episodes: dict[int, EpisodeState] = {}  # thread id -> that thread's episode
@@ -186,7 +188,12 @@ class HierVLAPolicy(PreTrainedPolicy):
     # ------------------------------------------------------------------ input checks
     def _check_batch(self, batch: dict, training: bool) -> None:
         cfg = self.config
-        for key in (cfg.side_camera_key, cfg.wrist_camera_key, OBS_STATE):
+        # Stage 2 training reads z from the skill cache: its batches carry no side camera.
+        skill_from_cache = training and cfg.stage == "control" and cfg.use_skill_cache
+        required = (cfg.wrist_camera_key, OBS_STATE)
+        if not skill_from_cache:
+            required = (cfg.side_camera_key, *required)
+        for key in required:
             if key not in batch:
                 raise KeyError(
                     f"HierVLA batch is missing {key!r}; present: {sorted(k for k in batch if k.startswith('observation'))}. "
@@ -365,8 +372,10 @@ class HierVLAPolicy(PreTrainedPolicy):
 
     def _denoiser(self):
         if self.config.compile_low_level and self._compiled_denoiser is None:
-            self._compiled_denoiser = torch.compile(self.low_level.denoiser, mode=self.config.compile_mode)
-        return self._compiled_denoiser or self.low_level.denoiser
+            denoiser = self.low_level.denoiser
+            step = denoiser.forward_cached if denoiser.attention == "prefix" else denoiser  # what each Euler step runs
+            self._compiled_denoiser = torch.compile(step, mode=self.config.compile_mode)
+        return self._compiled_denoiser  # None: the low level runs its own denoiser
 
     def _low_level_chunk(self, batch, k: int) -> Tensor:
         """One low-level call at step k of the horizon. Returns (B, chunk, A) normalised actions."""

@@ -36,11 +36,15 @@ class HierVLAInputCheckStep(ProcessorStep):
     camera_keys: list[str] = field(default_factory=list)
     state_key: str = "observation.state"
     state_dim: int = 0
+    # Cameras that training batches (transitions with actions) may lack: in stage 2 the side camera's
+    # information comes from the skill cache, and the dataset does not decode it. Inference needs them.
+    cached_in_training: list[str] = field(default_factory=list)
 
     def __call__(self, transition):
         obs = transition.get(TransitionKey.OBSERVATION) or {}
+        training = transition.get(TransitionKey.ACTION) is not None
         for key in self.camera_keys:
-            if key not in obs:
+            if key not in obs and not (training and key in self.cached_in_training):
                 cams = sorted(k for k in obs if k.startswith("observation.images."))
                 raise KeyError(
                     f"HierVLA input is missing camera {key!r} (cameras present: {cams}). Map your camera "
@@ -65,7 +69,8 @@ class HierVLAInputCheckStep(ProcessorStep):
         return transition
 
     def get_config(self) -> dict[str, Any]:
-        return {"camera_keys": list(self.camera_keys), "state_key": self.state_key, "state_dim": self.state_dim}
+        return {"camera_keys": list(self.camera_keys), "state_key": self.state_key, "state_dim": self.state_dim,
+                "cached_in_training": list(self.cached_in_training)}
 
     def transform_features(
         self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]
@@ -112,12 +117,14 @@ def make_hiervla_pre_post_processors(
 ]:
     steps = make_default_policy_processor_steps(config, dataset_stats)
     state = config.robot_state_feature
+    skill_from_cache = config.stage == "control" and config.use_skill_cache
     input_steps = [
         steps.rename_observations,
         steps.add_batch_dim,
         HierVLAInputCheckStep(
             camera_keys=[config.side_camera_key, config.wrist_camera_key],
             state_dim=state.shape[0] if state is not None else 0,
+            cached_in_training=[config.side_camera_key] if skill_from_cache else [],
         ),
         # A tokenizer *name*, never a live object: the step must serialise to JSON for the hub.
         CachedTokenizerStep(

@@ -32,6 +32,24 @@ DECODER_FIELDS = ("skill_horizon", "waypoint_query_times", "eef_history_length",
 SKILL_PREFIXES = ("high_level.", "waypoint_decoder.", "state_features.")
 
 
+def stop_decoding_side_camera(dataset_meta, side_camera_key: str) -> bool:
+    """Stage 2 reads z from the skill cache, so the training batches never use the side camera: drop its
+    video from this run's dataset features (the dataset decodes exactly the video keys of its metadata),
+    which saves one video decode per sample. The policy's own input features keep the camera (inference
+    runs the VLM on it), and the skill cache reads its frames through a dataset of its own.
+
+    Only video features are dropped; an image-stored camera is a parquet column the dataset loads anyway.
+    Returns whether the camera was dropped.
+    """
+    features = getattr(getattr(dataset_meta, "info", None), "features", None)
+    if not isinstance(features, dict) or features.get(side_camera_key, {}).get("dtype") != "video":
+        return False
+    del features[side_camera_key]
+    logging.info("HierVLA stage 2: z comes from the skill cache, so the side camera %r is not decoded for "
+                 "training batches", side_camera_key)
+    return True
+
+
 def resolve_checkpoint(path_or_repo: str) -> Path:
     """A local `pretrained_model` folder, or a hub id downloaded to the local cache."""
     from .paths import local_path_or_hub_id

@@ -22,8 +22,9 @@ import time
 from pathlib import Path
 
 
-def build_cache(skill_checkpoint: str, repo_id: str, root: str | None = None, cache_dir: str | None = None, inference_dtype: str | None = None, device: str = "cpu",
-                batch_size: int | None = None, num_workers: int | None = None) -> dict:
+def build_cache(skill_checkpoint: str, repo_id: str, root: str | None = None, cache_dir: str | None = None,
+                inference_dtype: str | None = None, device: str = "cpu", batch_size: int | None = None,
+                num_workers: int | None = None) -> dict:
     """Build (or find) the skill cache; returns {"path", "frames", "seconds", "frames_per_s", "reused"}."""
     from lerobot.configs import PreTrainedConfig
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata

@@ -63,8 +63,17 @@ def test_ratios_report_and_plot(tmp_path):
     assert r["step_latency_vs_smolvla"] == pytest.approx(0.03 / 2.8)
     assert r["step_latency_vs_floor"] == pytest.approx((0.03 + 0.23) / (0.026 + 0.23))
     assert r["stage2_samples_per_s_vs_smolvla"] == pytest.approx(50.0)
+    assert r["p99_step_vs_low_level_median"] is None  # no prefetch setting in this result: no number
     assert r["targets_met"] == {"step_latency_vs_smolvla": True, "step_latency_vs_floor": True,
-                                "stage2_samples_per_s_vs_smolvla": True}
+                                "stage2_samples_per_s_vs_smolvla": True, "p99_step_vs_low_level_median": None,
+                                "low_level_vs_modules_floor": None}
+    hier = res["policies"]["hiervla"]
+    hier["inference"]["H=10,n_action_steps=1,prefetch=9"] = {**hier["inference"]["H=10,n_action_steps=1"],
+                                                              "p99_s": 0.09}
+    hier["floor_parts"] = {"low_level": {"median": 0.03}, "modules_floor_s": 0.025}
+    r = cli.compute_ratios(res)
+    assert r["p99_step_vs_low_level_median"] == pytest.approx(3.0) and r["targets_met"]["p99_step_vs_low_level_median"] is False
+    assert r["low_level_vs_modules_floor"] == pytest.approx(1.2)
     del res["policies"]["smolvla"]
     r2 = cli.compute_ratios(res)  # a missing baseline gives None, not a number
     assert r2["step_latency_vs_smolvla"] is None and r2["targets_met"]["step_latency_vs_smolvla"] is None
@@ -103,6 +112,21 @@ def test_cli_tiny_end_to_end(tmp_path):
     assert h10["low_level_calls_episode"] == h10["n_steps"] + h10["n_warmup"]
     assert hier["inference"]["H=10,n_action_steps=10"]["low_level_calls_episode"] == 4
     assert set(hier["floor"]) == {"H=1", "H=5", "H=10"} and all(_pos(f["floor_s"]) for f in hier["floor"].values())
+    for k in ("p99_step_vs_low_level_median", "low_level_vs_modules_floor", "low_level_prefix_vs_full"):
+        assert _pos(res["ratios"][k]), (k, res["ratios"][k])
+    for key, prefetch, attention in (("H=10,n_action_steps=1,prefetch=2", 2, "full"),
+                                     ("H=10,n_action_steps=1,prefix", 0, "prefix"),
+                                     ("H=10,n_action_steps=1,prefetch=2,prefix", 2, "prefix")):
+        r = hier["inference"][key]
+        assert r["settings"] == {"skill_prefetch_steps": prefetch, "low_level_attention": attention}
+        assert r["p90_s"] <= r["p99_s"] <= r["max_s"] + 1e-12
+        assert r["vlm_calls_episode"] == (r["n_steps"] + r["n_warmup"]) // 10  # prefetch keeps ceil(T / H)
+    for attention in ("full", "prefix"):
+        fp = hier["floor_parts_by_attention"][attention]
+        assert set(fp["modules"]) == {"waypoint_decoder", "condition", "denoiser"}
+        assert fp["modules_floor_s"] == pytest.approx(sum(m["median"] for m in fp["modules"].values()))
+    md_text = md.read_text()
+    assert "p99 ms" in md_text and "modules, prefix attention" in md_text
     tr = hier["training"]
     assert _pos(tr["stage2_cached"]["samples_per_s"]) and _pos(tr["stage2_no_cache"]["samples_per_s"])
     assert tr["cache_build"]["path"] and os.path.isfile(tr["cache_build"]["path"])

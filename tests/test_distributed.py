@@ -82,6 +82,9 @@ def test_two_processes_train_both_stages_like_one(tiny_vlm, tiny_dataset, tmp_pa
     flow_two, flow_one = _losses(log2, "flow_loss"), _losses(log3, "flow_loss")
     assert abs(sum(flow_two) / len(flow_two) - sum(flow_one) / len(flow_one)) < 0.25 * sum(flow_one) / len(flow_one)
     assert json.loads((s1 / "config.json").read_text())["stage"] == "skill"
+    mean = lambda xs: sum(xs) / len(xs)  # noqa: E731
+    print(f"mean logged losses, 2 processes x batch 4 vs 1 process x batch 8: snn {mean(two):.3f} vs {mean(one):.3f}, "
+          f"flow {mean(flow_two):.3f} vs {mean(flow_one):.3f}")  # shown with pytest -s
 
 
 @pytest.mark.slow

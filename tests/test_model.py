@@ -76,8 +76,10 @@ def test_flow_loss_falls_on_a_fixed_batch(tiny_vlm, tiny_dataset, stage1_checkpo
     assert losses[-1] < 0.5 * losses[0], losses
 
 
-def test_padded_actions_do_not_move_the_policy_loss(tiny_vlm, tiny_dataset, stage1_checkpoint):
-    cfg = tiny_config(tiny_vlm, stage="control", skill_checkpoint=str(stage1_checkpoint))
+@pytest.mark.parametrize("attention", ["full", "prefix"])
+def test_padded_actions_do_not_move_the_policy_loss(tiny_vlm, tiny_dataset, stage1_checkpoint, attention):
+    cfg = tiny_config(tiny_vlm, stage="control", skill_checkpoint=str(stage1_checkpoint),
+                      low_level_attention=attention)
     policy = make_tiny_policy(cfg, tiny_dataset)
     batch = train_batch(cfg, tiny_dataset, [27, 28, 29])  # chunks run past the episode end
     assert batch["action_is_pad"].any()
@@ -135,6 +137,40 @@ def test_stage2_leaves_every_high_level_weight_unchanged(tiny_vlm, tiny_dataset,
         opt.step()
     for k, v in policy.high_level.state_dict().items():  # ... and never moved
         torch.testing.assert_close(v, before[k], rtol=0, atol=0)
+
+
+def test_stage2_training_batches_do_not_decode_the_side_camera(tiny_vlm, stage1_checkpoint, tmp_path):
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.policies.factory import make_policy
+
+    from lerobot_hiervla.processor_hiervla import make_hiervla_pre_post_processors
+    from lerobot_hiervla.synthetic import make_synthetic_libero_dataset
+
+    videos = make_synthetic_libero_dataset(tmp_path / "videos", episodes=2, frames=12, use_videos=True)
+    side, wrist = "observation.images.image", "observation.images.image2"
+    cfg = tiny_config(tiny_vlm, stage="control", skill_checkpoint=str(stage1_checkpoint),
+                      skill_cache_dir=str(tmp_path / "cache"))
+    # As lerobot-train does: the training dataset first, then the policy from that dataset's metadata.
+    train_set = LeRobotDataset(videos.repo_id, root=videos.root,
+                               delta_timestamps=resolve_delta_timestamps(cfg, videos.meta))
+    assert side in train_set[0]
+    policy = make_policy(cfg, ds_meta=train_set.meta)
+    item = train_set[3]
+    assert side not in item and wrist in item  # the side camera's video is no longer decoded
+    assert side in policy.config.input_features  # ... but inference still reads it
+    pre, _ = make_hiervla_pre_post_processors(policy.config, train_set.meta.stats)
+    loss, logs = policy.forward(pre(torch.utils.data.default_collate([train_set[i] for i in (3, 7, 15)])))
+    assert torch.isfinite(loss) and logs["flow_loss"] > 0  # the cache read the side camera on its own
+    # Inference with the same preprocessor still requires the side camera.
+    obs = {k: v for k, v in torch.utils.data.default_collate([train_set[3]]).items()
+           if k.startswith("observation.") or k == "task"}
+    with pytest.raises(KeyError, match="observation.images.image"):
+        pre(obs)
+    # Stage 1 keeps every camera.
+    stage1_set = LeRobotDataset(videos.repo_id, root=videos.root)
+    make_policy(tiny_config(tiny_vlm, stage="skill"), ds_meta=stage1_set.meta)
+    assert side in stage1_set[0]
 
 
 def test_skill_cache_equals_direct_high_level_and_is_reused(tiny_vlm, tiny_dataset, stage1_checkpoint, tmp_path):

@@ -21,7 +21,7 @@ BIN = Path(sys.executable).parent
 STEPS = 12  # fixed per run, a checkpoint every 2 steps
 FLAGS = ["--quick", "--policies", "hiervla", "act", "--demos-per-task", "1", "--eval-episodes", "1",
          "--episode-length", "10", "--image-size", "64", "--vlm-size", "tiny", "--fixed-steps", str(STEPS),
-         "--n-checkpoints", "6", "--batch-size", "4", "--no-nas-sweep"]
+         "--n-checkpoints", "6", "--batch-size", "4", "--no-nas-sweep", "--prefetch-eval", "2"]
 ENV = {**os.environ, "HIERVLA_STUDY_HEARTBEAT_S": "0.5"}
 
 
@@ -103,8 +103,12 @@ def test_every_step_writes_its_outputs(killed_then_resumed):
         assert all(v == STEPS for v in p["train_steps"].values()) and p["train_wall_s"] > 0
     assert res["policies"]["hiervla"]["eval"]["vlm_calls_per_episode"] == stats["episodes"][0]["vlm_calls"]
     assert "hiervla n_action_steps=2: off in these settings (--quick or --no-nas-sweep)" in res["not_run"]
+    # the same final checkpoint with the next skill prefetched 2 steps early: same VLM call count
+    assert res["prefetch"]["skill_prefetch_steps"] == 2 and res["prefetch"]["episodes"] == 1
+    assert res["prefetch"]["vlm_calls_per_episode"] == res["policies"]["hiervla"]["eval"]["vlm_calls_per_episode"]
     readme = (results / "README.md").read_text()
     assert "| hiervla |" in readme and "| act |" in readme and "lerobot-eval" in readme
+    assert "skill prefetch" in readme
     assert (results / "success_per_task.png").stat().st_size > 1000
 
 
@@ -125,6 +129,25 @@ def test_rerun_skips_everything_and_conflicts_are_refused(killed_then_resumed):
     assert info.stat().st_mtime_ns == mtime
     refused = study(wd, results, "--image-size", "32", "--steps", "report")
     assert refused.returncode == 2 and "--image-size=32 conflicts with 64" in refused.stderr
+
+
+def test_the_plan_fits_the_budget_and_pays_the_skill_cache_build_once(tmp_path):
+    from lerobot_hiervla.study.train import plan_steps, skill_cache_build_s, step_seconds
+
+    log = tmp_path / "train.log"
+    old = "\n$ lerobot-train (an earlier attempt)\n" + "step:1 updt_s:9.000 data_s:1.000\n" * 40
+    cache = ("HierVLA skill cache: 15000/30000 frames, 50.0 frames/s\n"
+             "HierVLA skill cache: 30000/30000 frames, 50.0 frames/s\n")
+    steps = "".join(f"step:{i} updt_s:{0.9 if i <= 15 else 0.5:.3f} data_s:0.020\n" for i in range(1, 41))
+    log.write_text(old + "\n$ lerobot-train --steps=40\n" + cache + steps)
+    assert step_seconds(log) == pytest.approx(0.52)  # newest segment only, its warm-up steps left out
+    assert skill_cache_build_s(log) == pytest.approx(600.0)
+    # 1600 s budget; calibration: 40 steps (20.8 s), 600 s of cache build and 30 s of start-up
+    target, startup = plan_steps(1600.0, 650.8, 40, 0.52, one_off_s=600.0)
+    assert startup == pytest.approx(30.0)  # the resumed segment pays the start-up again, not the cache build
+    assert target == 40 + int((1600.0 - 650.8 - 30.0) / 0.52 * 0.95)
+    # Without a cache build the whole non-step time is start-up.
+    assert plan_steps(1600.0, 50.8, 40, 0.52) == (40 + int((1600.0 - 50.8 - 30.0) / 0.52 * 0.95), pytest.approx(30.0))
 
 
 def test_quick_defaults_yield_to_given_flags():

@@ -196,7 +196,7 @@ def closed_loop(policy, pre: Callable | None, post: Callable | None, observation
     backbone calls (n_action_steps or skill_horizon); callers make warm-up and timed steps multiples of
     it so the timed mean is an exact amortised cost.
 
-    Returns: {"median_s","p90_s","mean_s","min_s","max_s","n_steps","n_warmup","period",
+    Returns: {"median_s","p90_s","p99_s","mean_s","min_s","max_s","n_steps","n_warmup","period",
               "backbone_calls_timed", "backbone_calls_per_episode" (at `episode_len` steps), rss fields}.
     """
     policy.reset()
@@ -219,7 +219,7 @@ def closed_loop(policy, pre: Callable | None, post: Callable | None, observation
         times = time_calls(step, n_steps, n_warmup=0)
     end = counter() if counter else 0
     s = summarize(times)
-    out = {"median_s": s.median, "p90_s": s.p90, "mean_s": s.mean, "min_s": s.min, "max_s": s.max,
+    out = {"median_s": s.median, "p90_s": s.p90, "p99_s": s.p99, "mean_s": s.mean, "min_s": s.min, "max_s": s.max,
            "n_steps": n_steps, "n_warmup": n_warmup, "period": period,
            "backbone_calls_warmup": mid - start, "backbone_calls_timed": end - mid,
            "backbone_calls_per_episode": math.ceil(episode_len / period), "episode_len": episode_len}

@@ -21,7 +21,8 @@ import time
 from pathlib import Path
 
 RATIO_TARGETS = {"step_latency_vs_smolvla": ("<=", 0.125), "step_latency_vs_floor": ("<=", 1.15),
-                 "stage2_samples_per_s_vs_smolvla": (">=", 20.0)}
+                 "stage2_samples_per_s_vs_smolvla": (">=", 20.0), "p99_step_vs_low_level_median": ("<=", 2.0),
+                 "low_level_vs_modules_floor": ("<=", 1.15)}
 ALL_POLICIES = ("hiervla", "smolvla", "diffusion_ddim10", "diffusion_ddpm100", "pi05")
 
 
@@ -32,7 +33,7 @@ def make_plan(quick: bool, tiny: bool) -> dict:
         return {"smolvla": {**base, "chunks": {1: 3, 10: 2}}, "diffusion_ddim10": {**base, "chunks": {1: 3, 10: 2}},
                 "diffusion_ddpm100": {**base, "chunks": {1: 2}, "train_iters": 0},
                 "hiervla": {**base, "horizons": [5, 10], "horizons_timed": 3, "n_action_steps": [1, 10],
-                            "floor_iters": 3, "cache_frames": 8}}
+                            "floor_iters": 3, "cache_frames": 8, "prefetch_steps": 2, "profile": False}}
     base = dict(warmup_chunks=1, train_warmup=1, train_batch=8, episode_len=300)
     if quick:
         return {"smolvla": {**base, "chunks": {1: 5, 10: 3}, "train_iters": 2},
@@ -41,12 +42,14 @@ def make_plan(quick: bool, tiny: bool) -> dict:
                 # has the same shapes, so kernels and allocator are already warm).
                 "diffusion_ddpm100": {**base, "chunks": {1: 2}, "train_iters": 0, "warmup_chunks": 0},
                 "hiervla": {**base, "horizons": [5, 10, 20, 50], "horizons_timed": 3, "n_action_steps": [1, 10],
-                            "train_iters": 10, "floor_iters": 5, "cache_frames": 16}}
+                            "long_horizons_timed": 30, "train_iters": 10, "floor_iters": 20, "cache_frames": 16,
+                            "prefetch_steps": 9}}
     return {"smolvla": {**base, "chunks": {1: 20, 10: 10}, "train_iters": 5},
             "diffusion_ddim10": {**base, "chunks": {1: 20, 10: 10}, "train_iters": 8},
             "diffusion_ddpm100": {**base, "chunks": {1: 5, 10: 3}, "train_iters": 0},
             "hiervla": {**base, "horizons": [5, 10, 20, 50], "horizons_timed": 6, "n_action_steps": [1, 10],
-                        "train_iters": 30, "floor_iters": 15, "cache_frames": 64}}
+                        "long_horizons_timed": 60, "train_iters": 30, "floor_iters": 40, "cache_frames": 64,
+                        "prefetch_steps": 9}}
 
 
 def _get(d: dict, *path, default=None):
@@ -64,6 +67,11 @@ def compute_ratios(res: dict) -> dict:
     hier_step = _get(pol, "hiervla", "inference", "H=10,n_action_steps=1")
     floor = _get(pol, "hiervla", "floor", "H=10")
     smol_train = _get(pol, "smolvla", "training", "samples_per_s")
+    hier_inf = _get(pol, "hiervla", "inference", default={}) or {}
+    prefetch = next((v for k, v in hier_inf.items() if k.startswith("H=10,n_action_steps=1,prefetch=")
+                     and not k.endswith(",prefix")), None)
+    parts = _get(pol, "hiervla", "floor_parts", default={}) or {}
+    by_attention = _get(pol, "hiervla", "floor_parts_by_attention", default={}) or {}
     hier_train = _get(pol, "hiervla", "training", "stage2_cached", "samples_per_s")
 
     def div(a, b):
@@ -75,6 +83,10 @@ def compute_ratios(res: dict) -> dict:
         "step_latency_vs_floor": div(_get(hier_step or {}, "mean_s"), _get(floor or {}, "floor_s")),
         "step_latency_vs_floor_median": div(_get(hier_step or {}, "median_s"), _get(floor or {}, "floor_s")),
         "stage2_samples_per_s_vs_smolvla": div(hier_train, smol_train),
+        "p99_step_vs_low_level_median": div(_get(prefetch or {}, "p99_s"), _get(parts, "low_level", "median")),
+        "low_level_vs_modules_floor": div(_get(parts, "low_level", "median"), parts.get("modules_floor_s")),
+        "low_level_prefix_vs_full": div(_get(by_attention, "prefix", "low_level", "median"),
+                                        _get(by_attention, "full", "low_level", "median")),
     }
     ratios["statistics"] = {
         "step_latency_vs_smolvla": "median per-step latency, HierVLA (skill_horizon=10, n_action_steps=1) / "
@@ -84,6 +96,13 @@ def compute_ratios(res: dict) -> dict:
         "step_latency_vs_floor_median": "HierVLA median per-step latency / the same floor",
         "stage2_samples_per_s_vs_smolvla": "HierVLA stage-2 (skill cache) training samples/s / SmolVLA's, "
                                            "batch 8, mean over timed optimizer steps",
+        "p99_step_vs_low_level_median": "p99 per-step latency with skill prefetch on (skill_horizon=10, "
+                                        "n_action_steps=1) / median low-level call timed alone",
+        "low_level_vs_modules_floor": "median low-level call / sum of the medians of its modules timed alone "
+                                      "(waypoint decoder, conditioning incl. wrist encoder, all denoiser steps), "
+                                      "interleaved in one loop",
+        "low_level_prefix_vs_full": "median low-level call with prefix attention (conditioning cached across "
+                                    "Euler steps) / with full attention",
     }
     ratios["targets"] = {k: f"{op} {v}" for k, (op, v) in RATIO_TARGETS.items()}
     met = {}

@@ -69,20 +69,74 @@ def _episode(policy, pre, post, obs, h: int, n_act: int, plan: dict) -> dict:
     return r
 
 
-def measure_floor(policy, pre, obs, n_iters: int) -> dict:
-    """Low-level call and VLM query, each timed alone on a warmed-up policy (seconds, mean/median/p90)."""
+def _module_calls(policy, batch, k: int) -> dict[str, Callable[[], object]]:
+    """The modules one low-level call runs, each callable alone on the inputs the call would give it:
+    waypoint decoder, conditioning (wrist encoder + token projections), and the denoiser's work over all
+    Euler steps (full attention: the whole sequence per step; prefix: the conditioning cache once, then the
+    suffix per step). What they leave out is the call's own glue: history stacking, noise, Euler updates."""
+    episode, cfg, low = policy.episode, policy.config, policy.low_level
+    history = torch.stack(list(episode.history), dim=1)  # (B, h, F)
+    state = history[:, -1]
+    k_t = torch.full((state.shape[0],), k, dtype=torch.long)
+    waypoints = policy.waypoint_decoder(episode.z, history, k_t, cfg.waypoint_query_times)
+    cond = low.condition(batch[cfg.wrist_camera_key], state, k_t, waypoints)
+    x = torch.randn(state.shape[0], cfg.chunk_size, cfg.action_dim)
+    times = [torch.full((state.shape[0],), 1.0 - i / cfg.num_denoise_steps) for i in range(cfg.num_denoise_steps)]
+    net = low.denoiser
+
+    def denoise():
+        if net.attention == "prefix":
+            cache = net.prefix_cache(cond)
+            return [net.forward_cached(cache, x, t) for t in times]
+        return [net(cond, x, t) for t in times]
+
+    return {"waypoint_decoder": lambda: policy.waypoint_decoder(episode.z, history, k_t, cfg.waypoint_query_times),
+            "condition": lambda: low.condition(batch[cfg.wrist_camera_key], state, k_t, waypoints),
+            "denoiser": denoise}
+
+
+def measure_floor(policy, pre, obs, n_iters: int, with_vlm: bool = True) -> dict:
+    """Low-level call, its modules and the VLM query, each timed alone on a warmed-up policy, interleaved
+    (one of each per round, so all see the same machine load). Seconds: median/p90/p99/mean/min/max.
+
+    `modules_floor_s` is the sum of the modules' medians: what the low-level call would cost with no glue.
+    """
     batch = pre(obs[0])
     with torch.inference_mode():
         policy.reset()
         policy.select_action(pre(obs[0]))  # sets z and the state history, as inside an episode
+        modules = _module_calls(policy, batch, 1)
         policy._low_level_chunk(batch, 1), policy._query_skill(batch)  # warm-up
-        ll, vlm = [], []
-        for _ in range(n_iters):  # interleaved, so both parts see the same machine load
+        for fn in modules.values():
+            fn()
+        ll, vlm, parts = [], [], {name: [] for name in modules}
+        for _ in range(n_iters):
             ll += time_calls(lambda i: policy._low_level_chunk(batch, 1), 1, n_warmup=0)
-            vlm += time_calls(lambda i: policy._query_skill(batch), 1, n_warmup=0)
+            for name, fn in modules.items():
+                parts[name] += time_calls(lambda i: fn(), 1, n_warmup=0)
+            if with_vlm:
+                vlm += time_calls(lambda i: policy._query_skill(batch), 1, n_warmup=0)
         tok = time_calls(lambda i: pre(obs[i % len(obs)]), max(20, n_iters), n_warmup=2)
-    sl, sv, st = summarize(ll), summarize(vlm), summarize(tok)
-    return {"low_level": sl.to_dict(), "vlm": sv.to_dict(), "preprocessor": st.to_dict()}
+    part_stats = {name: summarize(xs).to_dict() for name, xs in parts.items()}
+    return {"low_level": summarize(ll).to_dict(), "vlm": summarize(vlm).to_dict() if vlm else None,
+            "preprocessor": summarize(tok).to_dict(), "modules": part_stats,
+            "modules_floor_s": sum(p["median"] for p in part_stats.values()),
+            "low_level_attention": policy.config.low_level_attention, "iters": n_iters}
+
+
+def profile_low_level(policy, pre, obs, n_calls: int = 10, rows: int = 15) -> str:
+    """torch.profiler's top operators (by self CPU time) over `n_calls` low-level calls, as a text table."""
+    from torch.profiler import ProfilerActivity, profile
+
+    batch = pre(obs[0])
+    with torch.inference_mode():
+        policy.reset()
+        policy.select_action(pre(obs[0]))
+        policy._low_level_chunk(batch, 1)
+        with profile(activities=[ProfilerActivity.CPU]) as prof:
+            for _ in range(n_calls):
+                policy._low_level_chunk(batch, 1)
+    return prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=rows)
 
 
 def _stage2_data(work: Path, n_frames: int, image_size: int, batch_size: int, chunk: int, n_batches: int):
@@ -167,29 +221,50 @@ def bench_hiervla(vlm_folder, features, plan: dict, dtype: str = "fp32", tiny: b
     stats = dummy_stats(*features)
     res: dict = {"name": "HierVLA", "num_vlm_layers": 4 if tiny else 16, "inference": {}, "floor": {},
                  "fast_paths": {}}
-    settings = [(h, 1, inf_dtype) for h in plan["horizons"]]
-    settings += [(10, n, inf_dtype) for n in plan["n_action_steps"] if n != 1]
+    k = plan.get("prefetch_steps", 9)
+    settings = [(h, 1, inf_dtype, {}) for h in plan["horizons"]]
+    settings += [(10, n, inf_dtype, {}) for n in plan["n_action_steps"] if n != 1]
     if inf_dtype == "float32":
-        settings.append((10, 1, "bfloat16"))
-    settings.append((1, 1, inf_dtype))
-    floor = None
-    for h, n_act, idt in settings:
-        cfg = hiervla_config(vlm_folder, features, h, n_action_steps=n_act, tiny=tiny, inference_dtype=idt)
+        settings.append((10, 1, "bfloat16", {}))
+    settings.append((1, 1, inf_dtype, {}))
+    # The control loop that does not wait for the VLM, and the low level that caches its conditioning.
+    settings += [(10, 1, inf_dtype, {"skill_prefetch_steps": k}), (10, 1, inf_dtype, {"low_level_attention": "prefix"}),
+                 (10, 1, inf_dtype, {"skill_prefetch_steps": k, "low_level_attention": "prefix"})]
+    long_timed = plan.get("long_horizons_timed", plan["horizons_timed"])
+    res["floor_parts_by_attention"] = {}
+    for h, n_act, idt, extra in settings:
+        cfg = hiervla_config(vlm_folder, features, h, n_action_steps=n_act, tiny=tiny, inference_dtype=idt, **extra)
         policy, pre, post, build_s = build_hiervla(cfg, stats)
         res.setdefault("build", {"build_s": round(build_s, 2), **param_count(policy)})
-        p = dict(plan, horizons_timed=2 if h == 1 else plan["horizons_timed"])
+        key = (f"H={h},n_action_steps={n_act}" + (",bf16" if idt != inf_dtype else "")
+               + (f",prefetch={extra['skill_prefetch_steps']}" if "skill_prefetch_steps" in extra else "")
+               + (",prefix" if extra.get("low_level_attention") == "prefix" else ""))
+        # The settings the headline ratios read are timed over >= 300 steps; the others over a few horizons.
+        timed = long_timed if h == 10 and n_act == 1 and idt == inf_dtype else plan["horizons_timed"]
+        p = dict(plan, horizons_timed=2 if h == 1 else timed)
         r = _episode(policy, pre, post, obs, h, n_act, p)
-        key = f"H={h},n_action_steps={n_act}" + (",bf16" if idt != inf_dtype else "")
+        r["settings"] = {"skill_prefetch_steps": cfg.skill_prefetch_steps,
+                         "low_level_attention": cfg.low_level_attention}
         res["inference"][key] = r
-        log(f"  hiervla {key}: median {r['median_s']*1e3:.1f} ms  p90 {r['p90_s']*1e3:.1f}  mean "
-            f"{r['mean_s']*1e3:.1f} ms/step  VLM calls {r['backbone_calls_timed']}/{r['n_steps']} timed steps")
-        if h == 10 and n_act == 1 and idt == inf_dtype:
-            floor = measure_floor(policy, pre, obs, plan["floor_iters"])
-            res["floor_parts"] = floor
-            log(f"  hiervla floor parts: low level {floor['low_level']['mean']*1e3:.1f} ms, VLM query "
-                f"{floor['vlm']['mean']*1e3:.0f} ms, preprocessor {floor['preprocessor']['mean']*1e3:.2f} ms")
+        log(f"  hiervla {key}: median {r['median_s']*1e3:.1f} ms  p90 {r['p90_s']*1e3:.1f}  p99 {r['p99_s']*1e3:.0f}"
+            f"  max {r['max_s']*1e3:.0f}  mean {r['mean_s']*1e3:.1f} ms/step over {r['n_steps']} steps, VLM calls "
+            f"{r['backbone_calls_timed']}")
+        if h == 10 and n_act == 1 and idt == inf_dtype and "skill_prefetch_steps" not in extra:
+            full = cfg.low_level_attention == "full"  # the VLM query is the same with either low level
+            floor = measure_floor(policy, pre, obs, plan["floor_iters"], with_vlm=full)
+            res["floor_parts_by_attention"][cfg.low_level_attention] = floor
+            vlm_ms = f", VLM query {floor['vlm']['median']*1e3:.0f} ms" if floor["vlm"] else ""
+            log(f"  hiervla floor parts ({cfg.low_level_attention} attention): low level "
+                f"{floor['low_level']['median']*1e3:.1f} ms (modules alone {floor['modules_floor_s']*1e3:.1f} ms)"
+                f"{vlm_ms}, preprocessor {floor['preprocessor']['median']*1e3:.2f} ms")
+            if full:
+                res["floor_parts"] = floor
+            if plan.get("profile", True):
+                res.setdefault("low_level_profiles", {})[cfg.low_level_attention] = {
+                    "calls": 10, "table": profile_low_level(policy, pre, obs)}
         del policy, pre, post
         gc.collect()
+    floor = res.get("floor_parts")
     if floor is not None:
         ll, vlm = floor["low_level"]["mean"], floor["vlm"]["mean"]
         for h in sorted({1, *plan["horizons"]}):

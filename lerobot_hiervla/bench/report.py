@@ -43,13 +43,14 @@ def _f(x, nd=3):
 
 
 def inference_rows(res: dict) -> list[tuple]:
-    """(policy, setting, median_s, p90_s, mean_s, backbone calls per episode, episode_len, rss_peak_mb)."""
+    """(policy, setting, median_s, p90_s, p99_s, max_s, mean_s, timed steps, backbone calls per episode,
+    rss_peak_mb)."""
     rows = []
     for name, pol in res["policies"].items():
         for setting, r in (pol.get("inference") or {}).items():
             calls = r.get("vlm_calls_per_episode", r.get("backbone_calls_per_episode"))
-            rows.append((pol.get("name", name), setting, r["median_s"], r["p90_s"], r["mean_s"], calls,
-                         r.get("episode_len"), r.get("rss_peak_mb")))
+            rows.append((pol.get("name", name), setting, r["median_s"], r["p90_s"], r.get("p99_s"), r.get("max_s"),
+                         r["mean_s"], r.get("n_steps"), calls, r.get("rss_peak_mb")))
     return rows
 
 
@@ -82,10 +83,16 @@ def markdown_report(res: dict, plot_path: str | None = None, doc_path: str | Non
             "*Backbone calls* are VLM forwards for SmolVLA/HierVLA and UNet rollouts for Diffusion Policy, "
             "counted over a 300-step episode (LIBERO-goal length). RSS is the process's peak during the "
             "setting (it includes earlier models' leftovers).", "",
-            "| policy | setting | median ms | p90 ms | mean ms | backbone calls / 300 steps | peak RSS MiB |",
-            "|---|---|---:|---:|---:|---:|---:|"]
-    for name, setting, med, p90, mean, calls, _ep, rss in inference_rows(res):
-        out.append(f"| {name} | {setting} | {_ms(med)} | {_ms(p90)} | {_ms(mean)} | {calls} | {_f(rss, 5)} |")
+            "| policy | setting | median ms | p90 ms | p99 ms | max ms | mean ms | timed steps "
+            "| backbone calls / 300 steps | peak RSS MiB |",
+            "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for name, setting, med, p90, p99, mx, mean, n, calls, rss in inference_rows(res):
+        out.append(f"| {name} | {setting} | {_ms(med)} | {_ms(p90)} | {_ms(p99)} | {_ms(mx)} | {_ms(mean)} | {n} "
+                   f"| {calls} | {_f(rss, 5)} |")
+    out += ["", "HierVLA settings: `prefetch=K` starts the next skill's VLM query in the background K steps "
+            "before the horizon ends (`--policy.skill_prefetch_steps=K`); `prefix` is "
+            "`--policy.low_level_attention=prefix` (the conditioning's keys/values computed once per low-level "
+            "call)."]
     out += ["", "## Training throughput (batch 8, data in memory, one optimizer step per batch)", "",
             "`preprocessor -> forward -> backward -> clip_grad_norm_ -> AdamW step` with each policy's own "
             "optimizer preset (what `lerobot-train` runs); samples/s = batch / mean step time.", "",
@@ -121,6 +128,19 @@ def markdown_report(res: dict, plot_path: str | None = None, doc_path: str | Non
             meas = _get_mean(hier, key)
             out.append(f"| {f['skill_horizon']} | {_ms(f['low_level_s'])} | {_ms(f['vlm_s'])} | {_ms(f['floor_s'])} "
                        f"| {_ms(meas)} | {_f(meas / f['floor_s'] if meas else None)} |")
+    for attention, fp in (hier.get("floor_parts_by_attention") or {}).items():
+        if not fp.get("modules"):
+            continue
+        out += ["", f"### HierVLA low-level call and its modules, {attention} attention "
+                f"({fp.get('iters')} interleaved rounds, median ms)", "",
+                "| part | median ms | p90 ms |", "|---|---:|---:|",
+                f"| whole low-level call | {_ms(fp['low_level']['median'])} | {_ms(fp['low_level']['p90'])} |"]
+        for part, st in fp["modules"].items():
+            out.append(f"| {part} alone | {_ms(st['median'])} | {_ms(st['p90'])} |")
+        out.append(f"| sum of the modules | {_ms(fp['modules_floor_s'])} | |")
+    for attention, prof in (hier.get("low_level_profiles") or {}).items():
+        out += ["", f"### Profile of the low-level call, {attention} attention (torch.profiler, {prof['calls']} "
+                "calls, top operators by self CPU time)", "", "```", prof["table"].rstrip(), "```"]
     if plot_path:
         rel = os.path.relpath(plot_path, Path(doc_path).parent) if doc_path else plot_path
         out += ["", f"![per-step latency vs skill_horizon]({rel})"]

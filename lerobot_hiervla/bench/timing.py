@@ -49,6 +49,7 @@ class Stats:
     n: int
     median: float
     p90: float
+    p99: float
     mean: float
     min: float
     max: float
@@ -69,11 +70,11 @@ def percentile(xs: list[float], q: float) -> float:
 
 
 def summarize(xs: list[float]) -> Stats:
-    """Median, p90, mean, min, max and total of a non-empty list of durations (seconds)."""
+    """Median, p90, p99, mean, min, max and total of a non-empty list of durations (seconds)."""
     if not xs:
         raise ValueError("no samples")
-    return Stats(n=len(xs), median=statistics.median(xs), p90=percentile(xs, 90), mean=statistics.fmean(xs),
-                 min=min(xs), max=max(xs), total=sum(xs))
+    return Stats(n=len(xs), median=statistics.median(xs), p90=percentile(xs, 90), p99=percentile(xs, 99),
+                 mean=statistics.fmean(xs), min=min(xs), max=max(xs), total=sum(xs))
 
 
 def time_calls(fn: Callable[[int], object], n_iters: int, n_warmup: int = 1) -> list[float]:

@@ -111,6 +111,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--nas-sweep", dest="nas_sweep", action="store_true", help="run it with --quick too")
     p.add_argument("--no-curve", dest="curve", action="store_false",
                    help="skip evaluating intermediate checkpoints (learning curve)")
+    p.add_argument("--prefetch-eval", type=int, default=d.prefetch_eval, metavar="K",
+                   help="also evaluate the final HierVLA with its next skill computed K steps early "
+                        "(--policy.skill_prefetch_steps=K; default 0: off)")
     p.add_argument("--quick", action="store_true",
                    help="1 task, 3 demos, 3 min training per policy, 2 eval episodes of <= 100 steps, no sweep or curve")
     # Advanced (tests, smoke runs).

@@ -5,7 +5,8 @@ Episode i of a task starts from LIBERO init state i, so `--eval.n_episodes=E` ev
 has `eval_info.json` and is skipped on rerun; an unfinished folder is removed and evaluated again.
 
 Variants: `<policy>` (its final checkpoint), `<hiervla>@nas<k>` (Table II: the final HierVLA checkpoint
-at `--policy.n_action_steps=k`; k=1 is the plain evaluation), `<policy>@step<N>` (an intermediate
+at `--policy.n_action_steps=k`; k=1 is the plain evaluation), `hiervla@prefetch<K>` (the final HierVLA with
+`--policy.skill_prefetch_steps=K`), `<policy>@step<N>` (an intermediate
 checkpoint, for the learning curve of HierVLA and the best peer).
 """
 
@@ -106,6 +107,10 @@ class Evaluator:
                 for k in NAS_SWEEP[1:]:  # k=1 is the plain evaluation above
                     for t in self.s.task_ids:
                         self.one(f"{p}@nas{k}", p, ckpt, t, [f"--policy.n_action_steps={k}"])
+            if p == "hiervla" and self.s.prefetch_eval > 0:
+                k = self.s.prefetch_eval
+                for t in self.s.task_ids:
+                    self.one(f"{p}@prefetch{k}", p, ckpt, t, [f"--policy.skill_prefetch_steps={k}"])
         if self.s.curve:
             for p in self.curve_policies(ready):
                 ckpts = checkpoints(final_run_dir(self.L, p))

@@ -22,6 +22,8 @@ ABLATIONS = {
     "hiervla_snn0": ["--policy.snn_loss_weight=0"],
     "hiervla_h5": ["--policy.skill_horizon=5"],
     "hiervla_h20": ["--policy.skill_horizon=20"],
+    # The low level whose conditioning is computed once per call: does the faster design cost success?
+    "hiervla_prefix": ["--policy.low_level_attention=prefix"],
 }
 KNOWN_POLICIES = POLICIES + tuple(ABLATIONS)
 NAS_SWEEP = (1, 2, 3, 5, 10)  # Table II: executed low-level steps per chunk (chunk size 10)
@@ -52,6 +54,7 @@ class Settings:
     episode_length: int | None = None  # lerobot-eval --env.episode_length (None = LeRobot's per-suite max)
     nas_sweep: bool = True
     curve: bool = True  # evaluate intermediate checkpoints of HierVLA and the best peer
+    prefetch_eval: int = 0  # K > 0: also evaluate the final HierVLA with --policy.skill_prefetch_steps=K
     seed: int = 0
     quick: bool = False
 

@@ -137,6 +137,16 @@ def collect(s: Settings, layout: Layout, ledger: Ledger) -> dict:
             else:
                 why = "off in these settings (--quick or --no-nas-sweep)" if not s.nas_sweep else "not evaluated"
                 res["not_run"].append(f"hiervla n_action_steps={k}: {why}")
+    if "hiervla" in s.policies and s.prefetch_eval > 0:
+        k = s.prefetch_eval
+        r = variant_results(layout, f"hiervla@prefetch{k}", s.task_ids)
+        if r["episodes"]:
+            res["prefetch"] = {"skill_prefetch_steps": k, "success_rate": r["success_rate"],
+                               "successes": r["successes"], "episodes": r["episodes"],
+                               "vlm_calls_per_episode": r["vlm_calls_per_episode"],
+                               "per_task": {t: v["success_rate"] for t, v in r["per_task"].items()}}
+        else:
+            res["not_run"].append(f"hiervla skill_prefetch_steps={k}: not evaluated")
     if not res["learning_curves"]:
         why = "off in these settings (--quick or --no-curve)" if not s.curve else "no intermediate checkpoints evaluated"
         res["not_run"].append(f"learning curves: {why}")
@@ -184,7 +194,7 @@ def markdown(res: dict, s: Settings, layout: Layout) -> str:
         lines.append(f"| {p} | " + " | ".join(cells) + f" | {pct(ev['success_rate'])} | {ev['episodes']} | {steps} | "
                      f"{r['train_wall_s']:.0f} | {vlm} |")
     if not s.fixed_steps:
-        lines += ["", f"Budget per policy: {60 * s.train_minutes:.0f} s. A run's first segment (a 5-10 step calibration "
+        lines += ["", f"Budget per policy: {60 * s.train_minutes:.0f} s. A run's first segment (a 5-40 step calibration "
                   "that ends with a checkpoint) is never cut short, so a budget below start-up + calibration is "
                   "overrun: the table shows the wall-clock actually spent."]
     if res["nas_sweep"]:
@@ -192,6 +202,13 @@ def markdown(res: dict, s: Settings, layout: Layout) -> str:
                   "| n_action_steps | success % | episodes | VLM calls / ep |", "|---:|---:|---:|---:|"]
         for k, r in res["nas_sweep"].items():
             lines.append(f"| {k} | {pct(r['success_rate'])} | {r['episodes']} | {r['vlm_calls_per_episode'] or '–'} |")
+    if res.get("prefetch"):
+        r, plain = res["prefetch"], res["policies"]["hiervla"]["eval"]
+        lines += ["", "## HierVLA with skill prefetch (next skill computed K steps before the horizon ends)", "",
+                  "| skill_prefetch_steps | success % | episodes | VLM calls / ep |", "|---:|---:|---:|---:|",
+                  f"| 0 | {pct(plain['success_rate'])} | {plain['episodes']} | {plain['vlm_calls_per_episode'] or '–'} |",
+                  f"| {r['skill_prefetch_steps']} | {pct(r['success_rate'])} | {r['episodes']} | "
+                  f"{r['vlm_calls_per_episode'] or '–'} |"]
     figs = res.get("figures", {})
     for key, title in (("success", "Success per policy and task"), ("curve", "Learning curve"),
                        ("contact_sheet", "HierVLA: a successful (top) and a failed (bottom) episode")):

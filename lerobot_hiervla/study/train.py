@@ -28,7 +28,8 @@ from lerobot_hiervla.study.protocol import (
     subprocess_env, train_flags, training_episodes,
 )
 
-CALIB_STEPS = 10  # 5 with --quick
+CALIB_STEPS = 40  # 5 with --quick
+CALIB_WARMUP = 15  # calibration steps left out of the step time (first batches, allocator, caches warming up)
 SAFETY = 0.95  # fraction of the remaining budget the step count is planned for
 LOG_FREQ = 25
 
@@ -71,11 +72,41 @@ def last_checkpoint(out: Path) -> Path | None:
     return last if checkpoints(out) and (last / "train_config.json").is_file() else None
 
 
-def step_seconds(log: Path) -> float | None:
-    """Median (update + data) seconds per step from a log written with --log_freq=1 (warm-up skipped)."""
-    times = [float(a) + float(b) for a, b in re.findall(r"updt_s:([\d.]+) data_s:([\d.]+)", log.read_text())]
-    times = times[2:] or times
+def last_segment(log: Path) -> str:
+    """The output of the newest segment in a run's log (each segment starts with a `$ <command>` line)."""
+    text = log.read_text()
+    start = text.rfind("\n$ ")
+    return text[start:] if start >= 0 else text
+
+
+def step_seconds(log: Path, warmup: int = CALIB_WARMUP) -> float | None:
+    """Median (update + data) seconds per step of the newest segment, logged with --log_freq=1, its first
+    `warmup` steps skipped: the first steps of a run are not its steady pace (faster or slower by ~20 %)."""
+    times = [float(a) + float(b) for a, b in re.findall(r"updt_s:([\d.]+) data_s:([\d.]+)", last_segment(log))]
+    times = times[warmup:] or times
     return statistics.median(times) if times else None
+
+
+def skill_cache_build_s(log: Path) -> float:
+    """Seconds the newest segment spent building HierVLA's stage-2 skill cache (from its progress lines).
+    A resumed segment reads the cache back instead, so this part of the start-up is paid only once."""
+    found = re.findall(r"HierVLA skill cache: (\d+)/\d+ frames, ([\d.]+) frames/s", last_segment(log))
+    if not found:
+        return 0.0
+    done, rate = found[-1]
+    return int(done) / float(rate) if float(rate) > 0 else 0.0
+
+
+def plan_steps(budget_s: float, calib_wall_s: float, step_now: int, per_step_s: float,
+               one_off_s: float = 0.0) -> tuple[int, float]:
+    """(target steps, start-up seconds) for the rest of a run's budget after its calibration segment.
+
+    The calibration's wall time beyond its steps is start-up (imports, dataset, model), which the resumed
+    segment pays again, except `one_off_s` of work it does not repeat (the skill cache build).
+    """
+    startup = max(0.0, calib_wall_s - step_now * per_step_s - one_off_s)
+    left = budget_s - calib_wall_s - startup
+    return step_now + max(0, int(left / per_step_s * SAFETY)), startup
 
 
 class Trainer:
@@ -140,16 +171,16 @@ class Trainer:
             remaining = budget_s - self.ledger.wall_s(name)
             target = state.get("target_steps")
             if target is None and last is not None and fixed is None:  # calibrated: plan the rest
-                per_step = step_seconds(log) or 1.0
+                per_step = step_seconds(log, 0 if self.s.quick else CALIB_WARMUP) or 1.0
                 calib_wall = self.ledger.wall_s(name)
-                startup = max(0.0, calib_wall - step_now * per_step)
-                left = budget_s - calib_wall - startup
-                target = step_now + max(0, int(left / per_step * SAFETY))
+                cache_s = skill_cache_build_s(log)
+                target, startup = plan_steps(budget_s, calib_wall, step_now, per_step, cache_s)
                 state.update(target_steps=target, save_freq=max(1, math.ceil(target / self.s.n_checkpoints)),
                              per_step_s=round(per_step, 4), startup_s=round(startup, 1),
-                             calibration_wall_s=round(calib_wall, 1))
+                             skill_cache_build_s=round(cache_s, 1), calibration_wall_s=round(calib_wall, 1))
                 save_state()
-                self.say(f"[train] {name}: {per_step:.3f}s/step, start-up {startup:.0f}s -> {target} steps")
+                self.say(f"[train] {name}: {per_step:.3f}s/step, start-up {startup:.0f}s"
+                         + (f" (+ {cache_s:.0f}s skill cache build, once)" if cache_s else "") + f" -> {target} steps")
                 continue
             if target is not None and step_now >= target:
                 reason = "steps"
