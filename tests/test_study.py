@@ -21,7 +21,8 @@ BIN = Path(sys.executable).parent
 STEPS = 12  # fixed per run, a checkpoint every 2 steps
 FLAGS = ["--quick", "--policies", "hiervla", "act", "--demos-per-task", "1", "--eval-episodes", "1",
          "--episode-length", "10", "--image-size", "64", "--vlm-size", "tiny", "--fixed-steps", str(STEPS),
-         "--n-checkpoints", "6", "--batch-size", "4", "--no-nas-sweep", "--prefetch-eval", "2"]
+         "--n-checkpoints", "6", "--batch-size", "4", "--no-nas-sweep", "--prefetch-eval", "2",
+         "--eval-workers", "2"]
 ENV = {**os.environ, "HIERVLA_STUDY_HEARTBEAT_S": "0.5"}
 
 
@@ -148,6 +149,42 @@ def test_the_plan_fits_the_budget_and_pays_the_skill_cache_build_once(tmp_path):
     assert target == 40 + int((1600.0 - 650.8 - 30.0) / 0.52 * 0.95)
     # Without a cache build the whole non-step time is start-up.
     assert plan_steps(1600.0, 50.8, 40, 0.52) == (40 + int((1600.0 - 50.8 - 30.0) / 0.52 * 0.95), pytest.approx(30.0))
+
+
+def test_a_misjudged_plan_is_corrected_at_the_first_checkpoint(tmp_path):
+    import time
+
+    from lerobot_hiervla.study.ledger import Ledger
+    from lerobot_hiervla.study.protocol import Layout, Settings
+    from lerobot_hiervla.study.train import Trainer
+
+    out = tmp_path / "train"
+
+    def checkpoint(step):  # laid out as lerobot-train writes one
+        d = out / "checkpoints" / f"{step:06d}"
+        (d / "pretrained_model").mkdir(parents=True)
+        (d / "training_state").mkdir()
+        (d / "training_state" / "training_step.json").write_text(json.dumps({"step": step}))
+        last = out / "checkpoints" / "last"
+        last.unlink(missing_ok=True)
+        last.symlink_to(d.name)
+
+    checkpoint(40)  # the calibration's
+    ledger = Ledger(tmp_path / "ledger.jsonl")
+    ledger.add(run="r", kind="calibrate", wall_s=60.0)
+    trainer = Trainer(Settings(), Layout(tmp_path / "wd"), ledger, say=lambda msg: None)
+    state, saved = {"target_steps": 1000, "save_freq": 200, "startup_s": 20.0}, []
+    # The resumed segment began 220 s ago: 20 s of start-up, then 200 steps at 1 s each (the plan assumed less).
+    check = trainer._replan_check("r", out, state, lambda: saved.append(dict(state)), 1000.0, 40, time.time() - 220.0)
+    assert check() is False and not saved  # no checkpoint of this segment yet
+    checkpoint(240)
+    assert check() is True  # stop at this checkpoint and resume with the steps that fit
+    # 1000 s budget - 60 s calibration - 220 s so far - 20 s start-up of the next segment = 700 s at 1 s/step
+    assert abs(state["target_steps"] - (240 + int(700 * 0.95))) <= 2 and state["planned_steps"] == 1000
+    assert state["measured_step_s"] == pytest.approx(1.0, abs=0.01) and saved[-1]["replanned"]
+    assert state["save_freq"] == -(-state["target_steps"] // 5)
+    checkpoint(440)
+    assert check() is False  # once per run
 
 
 def test_quick_defaults_yield_to_given_flags():

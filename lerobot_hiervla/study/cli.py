@@ -60,6 +60,8 @@ def run_study(settings: Settings, workdir, steps=STEPS, results_dir=None, say=pr
     unknown = [p for p in settings.policies if p not in KNOWN_POLICIES]
     if unknown:
         raise ValueError(f"unknown policies {unknown}; known: {', '.join(KNOWN_POLICIES)}")
+    if settings.eval_workers < 1:
+        raise ValueError(f"--eval-workers={settings.eval_workers} must be >= 1")
     if settings.eval_episodes > settings.init_state_offset:
         raise ValueError(f"--eval-episodes={settings.eval_episodes} would evaluate on init states the demos use "
                          f"(recording starts at init state {settings.init_state_offset})")
@@ -114,6 +116,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--prefetch-eval", type=int, default=d.prefetch_eval, metavar="K",
                    help="also evaluate the final HierVLA with its next skill computed K steps early "
                         "(--policy.skill_prefetch_steps=K; default 0: off)")
+    p.add_argument("--eval-workers", type=int, default=d.eval_workers, metavar="N",
+                   help="lerobot-eval processes at once, each on its own (policy, task) with cores/N torch threads "
+                        "(default 1)")
     p.add_argument("--quick", action="store_true",
                    help="1 task, 3 demos, 3 min training per policy, 2 eval episodes of <= 100 steps, no sweep or curve")
     # Advanced (tests, smoke runs).

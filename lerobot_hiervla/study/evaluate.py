@@ -13,7 +13,9 @@ checkpoint, for the learning curve of HierVLA and the best peer).
 from __future__ import annotations
 
 import json
+import os
 import shutil
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from lerobot_hiervla.study.ledger import Ledger, run_logged, tail
@@ -72,7 +74,10 @@ class Evaluator:
         shutil.rmtree(out, ignore_errors=True)
         out.mkdir(parents=True)
         log = self.L.logs / f"eval_{variant.replace('@', '_')}_task{task_id}.log"
-        env = subprocess_env({"HIERVLA_STATS_PATH": str(out / STATS_FILE)} if policy.startswith("hiervla") else {})
+        extra_env = {"HIERVLA_STATS_PATH": str(out / STATS_FILE)} if policy.startswith("hiervla") else {}
+        if self.s.eval_workers > 1:  # parallel evaluations share the cores instead of oversubscribing them
+            extra_env["OMP_NUM_THREADS"] = str(max(1, (os.cpu_count() or 1) // self.s.eval_workers))
+        env = subprocess_env(extra_env)
         self.say(f"[eval] {variant} task {task_id}: {self.s.eval_episodes} episodes")
         rec = run_logged(self.command(policy, ckpt, task_id, out, list(extra)), log, env, self.ledger,
                          {"run": f"eval/{variant}/task{task_id}", "kind": "eval", "checkpoint": str(ckpt)}, heartbeat)
@@ -90,6 +95,18 @@ class Evaluator:
             return None
         return last_checkpoint(final_run_dir(self.L, policy))
 
+    def run_jobs(self, jobs: list[tuple]) -> None:
+        """`one(*job)` for each job, `eval_workers` at a time (in order when 1); the first error is raised
+        once the running evaluations have finished (each finished one is kept)."""
+        if self.s.eval_workers <= 1:
+            for job in jobs:
+                self.one(*job)
+            return
+        with ThreadPoolExecutor(self.s.eval_workers) as pool:
+            futures = [pool.submit(self.one, *job) for job in jobs]
+        for f in futures:
+            f.result()
+
     def run_all(self) -> list[str]:
         """Every evaluation the settings ask for; returns the names of what could not be run and why."""
         skipped = []
@@ -100,23 +117,21 @@ class Evaluator:
                 skipped.append(f"{p}: not evaluated, training not finished")
                 continue
             ready[p] = ckpt
-            for t in self.s.task_ids:
-                self.one(p, p, ckpt, t)
+        jobs = [(p, p, ckpt, t) for p, ckpt in ready.items() for t in self.s.task_ids]
         for p, ckpt in ready.items():
             if p == "hiervla" and self.s.nas_sweep:
-                for k in NAS_SWEEP[1:]:  # k=1 is the plain evaluation above
-                    for t in self.s.task_ids:
-                        self.one(f"{p}@nas{k}", p, ckpt, t, [f"--policy.n_action_steps={k}"])
+                jobs += [(f"{p}@nas{k}", p, ckpt, t, [f"--policy.n_action_steps={k}"])
+                         for k in NAS_SWEEP[1:] for t in self.s.task_ids]  # k=1 is the plain evaluation
             if p == "hiervla" and self.s.prefetch_eval > 0:
                 k = self.s.prefetch_eval
-                for t in self.s.task_ids:
-                    self.one(f"{p}@prefetch{k}", p, ckpt, t, [f"--policy.skill_prefetch_steps={k}"])
-        if self.s.curve:
-            for p in self.curve_policies(ready):
-                ckpts = checkpoints(final_run_dir(self.L, p))
-                for step, ck in list(ckpts.items())[:-1]:  # the last one is the final evaluation
-                    for t in self.s.task_ids:
-                        self.one(f"{p}@step{step}", p, ck, t)
+                jobs += [(f"{p}@prefetch{k}", p, ckpt, t, [f"--policy.skill_prefetch_steps={k}"])
+                         for t in self.s.task_ids]
+        self.run_jobs(jobs)
+        if self.s.curve:  # the best peer is known once the final evaluations are in
+            jobs = [(f"{p}@step{step}", p, ck, t) for p in self.curve_policies(ready)
+                    for step, ck in list(checkpoints(final_run_dir(self.L, p)).items())[:-1]  # last = final
+                    for t in self.s.task_ids]
+            self.run_jobs(jobs)
         return skipped
 
     def curve_policies(self, ready: dict) -> list[str]:

@@ -74,18 +74,20 @@ class Ledger:
 
 
 def run_logged(cmd: list[str], log: Path, env: dict, ledger: Ledger, record: dict, heartbeat: Path,
-               deadline: float | None = None, progress=None, death_signal: int = signal.SIGKILL) -> dict:
+               deadline: float | None = None, progress=None, death_signal: int = signal.SIGKILL,
+               stop_when=None) -> dict:
     """Run `cmd` (stdin closed, output to `log`), beating `heartbeat`; stop it at `deadline` (epoch s).
 
     The child gets `death_signal` if the study dies (SIGINT lets `hiervla-demos` finish the episode it is
     writing).
-    `progress()` returns the step reached so far (stored with each beat). Returns the ledger record:
-    `record` + wall_s, returncode, stopped_at_deadline, step.
+    `progress()` returns the step reached so far (stored with each beat); `stop_when()`, asked after each
+    beat, stops the child early when true. Returns the ledger record: `record` + wall_s, returncode,
+    stopped_at_deadline, stopped_early, step.
     """
     log.parent.mkdir(parents=True, exist_ok=True)
     heartbeat.parent.mkdir(parents=True, exist_ok=True)
     start = time.time()
-    stopped = False
+    stopped = early = False
     with open(log, "a") as f:
         f.write(f"\n$ {' '.join(cmd)}\n")
         f.flush()
@@ -103,8 +105,9 @@ def run_logged(cmd: list[str], log: Path, env: dict, ledger: Ledger, record: dic
             tmp = heartbeat.with_suffix(".tmp")
             tmp.write_text(json.dumps(beat))
             os.replace(tmp, heartbeat)
-            if deadline is not None and now >= deadline:
-                stopped = True
+            early = stop_when is not None and stop_when()
+            if early or (deadline is not None and now >= deadline):
+                stopped = not early
                 proc.terminate()
                 try:
                     proc.wait(timeout=30)
@@ -113,7 +116,7 @@ def run_logged(cmd: list[str], log: Path, env: dict, ledger: Ledger, record: dic
                     proc.wait()
                 break
     out = {**record, "cmd": shlex.join(cmd), "wall_s": round(time.time() - start, 1), "returncode": proc.returncode,
-           "stopped_at_deadline": stopped, "step": progress() if progress else None}
+           "stopped_at_deadline": stopped, "stopped_early": early, "step": progress() if progress else None}
     ledger.add(**out)
     heartbeat.unlink(missing_ok=True)
     return out

@@ -55,6 +55,7 @@ class Settings:
     nas_sweep: bool = True
     curve: bool = True  # evaluate intermediate checkpoints of HierVLA and the best peer
     prefetch_eval: int = 0  # K > 0: also evaluate the final HierVLA with --policy.skill_prefetch_steps=K
+    eval_workers: int = 1  # lerobot-eval processes at once (one (policy, task) each; results do not depend on it)
     seed: int = 0
     quick: bool = False
 

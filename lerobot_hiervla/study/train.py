@@ -153,11 +153,11 @@ class Trainer:
                 return max(checkpoints(out), default=0)
             return beat
 
-        def segment(cmd: list[str], kind: str, deadline: float | None):
+        def segment(cmd: list[str], kind: str, deadline: float | None, stop_when=None):
             spent = self.ledger.wall_s(name)
             rec = run_logged(cmd, log, env, self.ledger, {"run": name, "kind": kind}, heartbeat, deadline,
-                             progress(spent, time.time()))
-            if rec["returncode"] != 0 and not rec["stopped_at_deadline"]:
+                             progress(spent, time.time()), stop_when=stop_when)
+            if rec["returncode"] != 0 and not (rec["stopped_at_deadline"] or rec["stopped_early"]):
                 raise RuntimeError(f"lerobot-train failed for {name} (exit {rec['returncode']}); log {log}:\n"
                                    + tail(log))
             return rec
@@ -205,9 +205,11 @@ class Trainer:
                         None if fixed else deadline + 120)  # calibration may overrun a tiny budget
                 continue
             self.say(f"[train] {name}: resume at step {step_now}/{target} ({remaining:.0f}s of budget left)")
+            check = None if fixed or state.get("replanned") else self._replan_check(
+                name, out, state, save_state, budget_s, step_now, time.time())
             segment([bin_path("lerobot-train"), "--resume=true", f"--config_path={last / 'train_config.json'}",
                      f"--steps={target}", f"--save_freq={state['save_freq']}", f"--log_freq={LOG_FREQ}"],
-                    "train", deadline)
+                    "train", deadline, check)
 
         prune_optimizer_states(out)
         ckpts = checkpoints(out)
@@ -217,6 +219,31 @@ class Trainer:
         save_state()
         self.say(f"[train] {name}: finished by {reason}: {state['steps_reached']} steps in {state['wall_s']:.0f}s")
         return state
+
+    def _replan_check(self, name, out, state, save_state, budget_s, first_step, seg_start):
+        """A `stop_when` for the first resumed segment: at its first checkpoint, the steady pace is measured
+        (wall seconds per step since the segment started, less its start-up). If the planned steps would end
+        more than 3 % away from the budget, the segment stops at that checkpoint and resumes with the steps
+        that fit: the calibration's short sample misjudges some runs by 10-20 %, and a run cut by its
+        deadline loses the steps after its last checkpoint and never finishes its LR schedule."""
+        def check() -> bool:
+            newer = [step for step in checkpoints(out) if step > first_step]
+            if not newer or state.get("replanned"):
+                return False
+            ckpt, elapsed = min(newer), time.time() - seg_start
+            pace = max(1e-6, (elapsed - state.get("startup_s", 0.0)) / (ckpt - first_step))
+            left = budget_s - self.ledger.wall_s(name) - elapsed - state.get("startup_s", 0.0)
+            target = ckpt + max(0, int(left / pace * SAFETY))
+            planned = state["target_steps"]
+            state.update(replanned=True, measured_step_s=round(pace, 4))
+            stop = abs(target - planned) > 0.03 * planned
+            if stop:
+                state.update(target_steps=target, planned_steps=planned,
+                             save_freq=max(1, math.ceil(target / self.s.n_checkpoints)))
+                self.say(f"[train] {name}: measured {pace:.3f}s/step at step {ckpt}: {planned} -> {target} steps")
+            save_state()
+            return stop
+        return check
 
     # ----------------------------------------------------------------------------------------- policies
     def train_policy(self, policy: str) -> dict:
