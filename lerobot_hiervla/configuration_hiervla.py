@@ -148,6 +148,11 @@ class HierVLAConfig(PreTrainedConfig):
     # LeRobot's base defaults to True, which makes a plain `lerobot-train` die asking for a repo_id.
     push_to_hub: bool = False
 
+    @property
+    def skill_from_cache(self) -> bool:
+        """Stage 2 training takes z from the skill cache, so its batches need no side camera."""
+        return self.stage == "control" and self.use_skill_cache
+
     def __post_init__(self):
         super().__post_init__()
 

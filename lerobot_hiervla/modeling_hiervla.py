@@ -92,7 +92,7 @@ class HierVLAPolicy(PreTrainedPolicy):
             if not _weights_from_checkpoint:
                 load_skill_checkpoint(self, config.skill_checkpoint)
             self.high_level.freeze_all()
-            if dataset_meta is not None and config.use_skill_cache:
+            if dataset_meta is not None and config.skill_from_cache:
                 stop_decoding_side_camera(dataset_meta, config.side_camera_key)
         self._compiled_denoiser = None
         self.telemetry = EpisodeTelemetry()
@@ -188,10 +188,8 @@ class HierVLAPolicy(PreTrainedPolicy):
     # ------------------------------------------------------------------ input checks
     def _check_batch(self, batch: dict, training: bool) -> None:
         cfg = self.config
-        # Stage 2 training reads z from the skill cache: its batches carry no side camera.
-        skill_from_cache = training and cfg.stage == "control" and cfg.use_skill_cache
         required = (cfg.wrist_camera_key, OBS_STATE)
-        if not skill_from_cache:
+        if not (training and cfg.skill_from_cache):
             required = (cfg.side_camera_key, *required)
         for key in required:
             if key not in batch:

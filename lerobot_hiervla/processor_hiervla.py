@@ -117,14 +117,13 @@ def make_hiervla_pre_post_processors(
 ]:
     steps = make_default_policy_processor_steps(config, dataset_stats)
     state = config.robot_state_feature
-    skill_from_cache = config.stage == "control" and config.use_skill_cache
     input_steps = [
         steps.rename_observations,
         steps.add_batch_dim,
         HierVLAInputCheckStep(
             camera_keys=[config.side_camera_key, config.wrist_camera_key],
             state_dim=state.shape[0] if state is not None else 0,
-            cached_in_training=[config.side_camera_key] if skill_from_cache else [],
+            cached_in_training=[config.side_camera_key] if config.skill_from_cache else [],
         ),
         # A tokenizer *name*, never a live object: the step must serialise to JSON for the hub.
         CachedTokenizerStep(
