@@ -108,11 +108,14 @@ def _file_digest(path: Path, h) -> None:
 
 def cache_key(policy, dataset_root: Path) -> str:
     """sha256 over the high level's weights and state features (as loaded, so a fresh stage-2 run and its
-    `--resume=true` get the same key), the dataset's files and the high level's input settings."""
+    `--resume=true` get the same key), the dataset's files, the high level's input settings and the dtype the
+    VLM runs in."""
     cfg = policy.config
     h = hashlib.sha256()
     settings = {f: getattr(cfg, f) for f in HIGH_LEVEL_FIELDS}
     settings["effective_image_size"] = policy.high_level.image_size
+    # A bf16-built table is not the fp32 one: a run in the other dtype builds its own instead of training on it.
+    settings["inference_dtype"] = cfg.inference_dtype
     h.update(json.dumps(settings, sort_keys=True, default=str).encode())
     tensors = {f"high_level.{k}": v for k, v in policy.high_level.state_dict().items()}
     tensors.update({f"state_features.{k}": v for k, v in policy.state_features.state_dict().items()})

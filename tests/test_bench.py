@@ -41,6 +41,34 @@ def test_peak_rss_sees_an_allocation():
     assert timing.set_threads(1)["torch_num_threads"] == 1
 
 
+def test_busy_cores_see_a_busy_thread_and_the_warning_ignores_a_run_that_just_ended():
+    import threading
+
+    stop = threading.Event()
+
+    def spin():
+        while not stop.is_set():
+            pass
+
+    worker = threading.Thread(target=spin)
+    worker.start()
+    try:
+        busy = timing.cpu_busy_cores(0.5)
+    finally:
+        stop.set()
+        worker.join()
+    assert busy is not None and 0.5 <= busy <= (os.cpu_count() or 1) + 0.05
+    cores = os.cpu_count() or 1
+    # A quiet start (busy cores sampled just before the run) is quiet even if the 1-min load still counts the
+    # previous run; an old JSON without the sample falls back to that load.
+    quiet = {"cpu_busy_cores_start": 0.05, "load_avg_1m": float(cores)}
+    assert cli.start_busy(quiet) == 0.05 and cli.busy_warning(cli.start_busy(quiet), 2.0, 2) is None
+    assert cli.start_busy({"load_avg_1m": float(cores)}) == float(cores)
+    warn = cli.busy_warning(float(cores), 2.0, 2)
+    assert warn is not None and f"{float(cores)} cores busy at the start" in warn
+    assert cli.busy_warning(0.0, 2.0 + cores, 2) is not None  # others appeared during the run
+
+
 def _fake_result() -> dict:
     step = lambda med, mean: {"median_s": med, "p90_s": mean * 2, "mean_s": mean, "backbone_calls_per_episode": 30,
                               "episode_len": 300, "rss_peak_mb": 100.0}
@@ -125,6 +153,10 @@ def test_cli_tiny_end_to_end(tmp_path):
         fp = hier["floor_parts_by_attention"][attention]
         assert set(fp["modules"]) == {"waypoint_decoder", "condition", "denoiser"}
         assert fp["modules_floor_s"] == pytest.approx(sum(m["median"] for m in fp["modules"].values()))
+    ab = hier["floor_parts"]["attention_ab"]  # the prefix/full ratio's two sides, timed in the same rounds
+    assert {k: v["n"] for k, v in ab.items()} == {"full": 3, "prefix": 3}
+    assert res["ratios"]["low_level_prefix_vs_full"] == pytest.approx(ab["prefix"]["median"] / ab["full"]["median"])
+    assert "denoiser switched to prefix attention" in md.read_text()
     md_text = md.read_text()
     assert "p99 ms" in md_text and "modules, prefix attention" in md_text
     tr = hier["training"]

@@ -207,6 +207,8 @@ def test_skill_cache_equals_direct_high_level_and_is_reused(tiny_vlm, tiny_datas
                                          skill_cache_dir=str(tmp_path)), tiny_dataset)
     assert cache_key(other, tiny_dataset.root) != files[0].stem
     assert cache_key(again, tiny_dataset.root) == files[0].stem
+    again.config.inference_dtype = "bfloat16"  # z computed in bf16 is another table
+    assert cache_key(again, tiny_dataset.root) != files[0].stem
 
 
 def _obs(cfg, tiny_dataset, frames):

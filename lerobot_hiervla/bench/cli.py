@@ -42,13 +42,15 @@ def make_plan(quick: bool, tiny: bool) -> dict:
                 # has the same shapes, so kernels and allocator are already warm).
                 "diffusion_ddpm100": {**base, "chunks": {1: 2}, "train_iters": 0, "warmup_chunks": 0},
                 "hiervla": {**base, "horizons": [5, 10, 20, 50], "horizons_timed": 3, "n_action_steps": [1, 10],
-                            "long_horizons_timed": 30, "train_iters": 10, "floor_iters": 20, "cache_frames": 16,
+                            "long_horizons_timed": 30, "train_iters": 10, "floor_iters": 100, "floor_vlm_iters": 20,
+                            "cache_frames": 16,
                             "prefetch_steps": 9}}
     return {"smolvla": {**base, "chunks": {1: 20, 10: 10}, "train_iters": 5},
             "diffusion_ddim10": {**base, "chunks": {1: 20, 10: 10}, "train_iters": 8},
             "diffusion_ddpm100": {**base, "chunks": {1: 5, 10: 3}, "train_iters": 0},
             "hiervla": {**base, "horizons": [5, 10, 20, 50], "horizons_timed": 6, "n_action_steps": [1, 10],
-                        "long_horizons_timed": 60, "train_iters": 30, "floor_iters": 40, "cache_frames": 64,
+                        "long_horizons_timed": 60, "train_iters": 30, "floor_iters": 200, "floor_vlm_iters": 40,
+                        "cache_frames": 64,
                         "prefetch_steps": 9}}
 
 
@@ -85,8 +87,10 @@ def compute_ratios(res: dict) -> dict:
         "stage2_samples_per_s_vs_smolvla": div(hier_train, smol_train),
         "p99_step_vs_low_level_median": div(_get(prefetch or {}, "p99_s"), _get(parts, "low_level", "median")),
         "low_level_vs_modules_floor": div(_get(parts, "low_level", "median"), parts.get("modules_floor_s")),
-        "low_level_prefix_vs_full": div(_get(by_attention, "prefix", "low_level", "median"),
-                                        _get(by_attention, "full", "low_level", "median")),
+        # Both sides timed on one policy in the same rounds when available (older JSONs: two separate floors).
+        "low_level_prefix_vs_full": div(_get(parts, "attention_ab", "prefix", "median"),
+                                        _get(parts, "attention_ab", "full", "median")) if parts.get("attention_ab")
+        else div(_get(by_attention, "prefix", "low_level", "median"), _get(by_attention, "full", "low_level", "median")),
     }
     ratios["statistics"] = {
         "step_latency_vs_smolvla": "median per-step latency, HierVLA (skill_horizon=10, n_action_steps=1) / "
@@ -102,7 +106,8 @@ def compute_ratios(res: dict) -> dict:
                                       "(waypoint decoder, conditioning incl. wrist encoder, all denoiser steps), "
                                       "interleaved in one loop",
         "low_level_prefix_vs_full": "median low-level call with prefix attention (conditioning cached across "
-                                    "Euler steps) / with full attention",
+                                    "Euler steps) / with full attention, same weights, alternated in the "
+                                    "same rounds",
     }
     ratios["targets"] = {k: f"{op} {v}" for k, (op, v) in RATIO_TARGETS.items()}
     met = {}
@@ -179,7 +184,7 @@ def run(args) -> dict:
     res["skipped"]["gpu"] = "no GPU in this environment: CUDA paths (torch.compile / CUDA graphs) not measured"
     res["total_wall_s"] = round(time.perf_counter() - t_all, 1)
     res["machine"]["load_avg_1m_end"] = round(os.getloadavg()[0], 2)
-    warn = busy_warning(res["machine"].get("load_avg_1m") or 0, res["machine"]["load_avg_1m_end"], args.threads)
+    warn = busy_warning(start_busy(res["machine"]), res["machine"]["load_avg_1m_end"], args.threads)
     if warn:
         res["warnings"] = [warn]
         log("WARNING: " + warn)
@@ -188,14 +193,21 @@ def run(args) -> dict:
     return res
 
 
+def start_busy(machine: dict) -> float:
+    """Others' load when the run started: busy cores sampled just before it (older JSONs: 1-min load)."""
+    busy = machine.get("cpu_busy_cores_start")
+    return busy if busy is not None else (machine.get("load_avg_1m") or 0)
+
+
 def busy_warning(load_start: float, load_end: float, threads: int) -> str | None:
-    """Other work on the cores? The start load is others' alone; the end load includes this run's own
-    `threads` busy threads, so only what exceeds them counts."""
+    """Other work on the cores? `load_start` is others' alone (busy cores sampled just before the run, so a
+    run that has just ended does not count); the end's 1-min load includes this run's own `threads` busy
+    threads, so only what exceeds them counts."""
     cores = os.cpu_count() or 1
     others = max(load_start, load_end - threads)
     if others > 0.5 * cores:
-        return (f"machine busy: others' 1-min load up to {others:.2f} on {cores} cores (start {load_start}, end "
-                f"{load_end} incl. this run's {threads} threads); contended timings are inflated (small kernels "
+        return (f"machine busy: others' load up to {others:.2f} on {cores} cores ({load_start} cores busy at the "
+                f"start; 1-min load {load_end} at the end incl. this run's {threads} threads); contended timings are inflated (small kernels "
                 "worst), so re-run on a quiet machine before quoting numbers")
     return None
 
@@ -230,7 +242,7 @@ def main(argv: list[str] | None = None) -> int:
         res = json.loads(Path(args.from_json).read_text())
         res["ratios"] = compute_ratios(res)
         m = res.get("machine", {})
-        warn = busy_warning(m.get("load_avg_1m") or 0, m.get("load_avg_1m_end") or 0,
+        warn = busy_warning(start_busy(m), m.get("load_avg_1m_end") or 0,
                             res.get("settings", {}).get("torch_num_threads", args.threads))
         res["warnings"] = [warn] if warn else []
     else:

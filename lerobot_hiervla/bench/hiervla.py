@@ -95,11 +95,15 @@ def _module_calls(policy, batch, k: int) -> dict[str, Callable[[], object]]:
             "denoiser": denoise}
 
 
-def measure_floor(policy, pre, obs, n_iters: int, with_vlm: bool = True) -> dict:
+def measure_floor(policy, pre, obs, n_iters: int, with_vlm: bool = True, vlm_iters: int | None = None,
+                  attention_ab: bool = False) -> dict:
     """Low-level call, its modules and the VLM query, each timed alone on a warmed-up policy, interleaved
     (one of each per round, so all see the same machine load). Seconds: median/p90/p99/mean/min/max.
 
     `modules_floor_s` is the sum of the modules' medians: what the low-level call would cost with no glue.
+    The VLM query (seconds on a CPU) is timed in the first `vlm_iters` rounds only (default: all).
+    `attention_ab`: each round also times the same low-level call with the denoiser switched to full and to
+    prefix attention (same weights; only the cost is compared), as `attention_ab` {full, prefix}.
     """
     batch = pre(obs[0])
     with torch.inference_mode():
@@ -109,19 +113,32 @@ def measure_floor(policy, pre, obs, n_iters: int, with_vlm: bool = True) -> dict
         policy._low_level_chunk(batch, 1), policy._query_skill(batch)  # warm-up
         for fn in modules.values():
             fn()
+        net, own_attention = policy.low_level.denoiser, policy.low_level.denoiser.attention
         ll, vlm, parts = [], [], {name: [] for name in modules}
-        for _ in range(n_iters):
-            ll += time_calls(lambda i: policy._low_level_chunk(batch, 1), 1, n_warmup=0)
-            for name, fn in modules.items():
-                parts[name] += time_calls(lambda i: fn(), 1, n_warmup=0)
-            if with_vlm:
-                vlm += time_calls(lambda i: policy._query_skill(batch), 1, n_warmup=0)
+        ab = {"full": [], "prefix": []} if attention_ab else {}
+        vlm_iters = n_iters if vlm_iters is None else min(vlm_iters, n_iters)
+        try:
+            for i in range(n_iters):
+                ll += time_calls(lambda _: policy._low_level_chunk(batch, 1), 1, n_warmup=0)
+                for name, fn in modules.items():
+                    parts[name] += time_calls(lambda _: fn(), 1, n_warmup=0)
+                for attention in (("full", "prefix") if i % 2 == 0 else ("prefix", "full")) if ab else ():
+                    net.attention = attention  # alternate the order so neither side always runs first
+                    ab[attention] += time_calls(lambda _: policy._low_level_chunk(batch, 1), 1, n_warmup=0)
+                net.attention = own_attention
+                if with_vlm and i < vlm_iters:
+                    vlm += time_calls(lambda _: policy._query_skill(batch), 1, n_warmup=0)
+        finally:
+            net.attention = own_attention
         tok = time_calls(lambda i: pre(obs[i % len(obs)]), max(20, n_iters), n_warmup=2)
     part_stats = {name: summarize(xs).to_dict() for name, xs in parts.items()}
-    return {"low_level": summarize(ll).to_dict(), "vlm": summarize(vlm).to_dict() if vlm else None,
-            "preprocessor": summarize(tok).to_dict(), "modules": part_stats,
-            "modules_floor_s": sum(p["median"] for p in part_stats.values()),
-            "low_level_attention": policy.config.low_level_attention, "iters": n_iters}
+    out = {"low_level": summarize(ll).to_dict(), "vlm": summarize(vlm).to_dict() if vlm else None,
+           "preprocessor": summarize(tok).to_dict(), "modules": part_stats,
+           "modules_floor_s": sum(p["median"] for p in part_stats.values()),
+           "low_level_attention": own_attention, "iters": n_iters, "vlm_iters": vlm_iters if with_vlm else 0}
+    if ab:
+        out["attention_ab"] = {k: summarize(v).to_dict() for k, v in ab.items()}
+    return out
 
 
 def profile_low_level(policy, pre, obs, n_calls: int = 10, rows: int = 15) -> str:
@@ -251,7 +268,8 @@ def bench_hiervla(vlm_folder, features, plan: dict, dtype: str = "fp32", tiny: b
             f"{r['backbone_calls_timed']}")
         if h == 10 and n_act == 1 and idt == inf_dtype and "skill_prefetch_steps" not in extra:
             full = cfg.low_level_attention == "full"  # the VLM query is the same with either low level
-            floor = measure_floor(policy, pre, obs, plan["floor_iters"], with_vlm=full)
+            floor = measure_floor(policy, pre, obs, plan["floor_iters"], with_vlm=full,
+                                  vlm_iters=plan.get("floor_vlm_iters"), attention_ab=full)
             res["floor_parts_by_attention"][cfg.low_level_attention] = floor
             vlm_ms = f", VLM query {floor['vlm']['median']*1e3:.0f} ms" if floor["vlm"] else ""
             log(f"  hiervla floor parts ({cfg.low_level_attention} attention): low level "

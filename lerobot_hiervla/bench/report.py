@@ -67,7 +67,8 @@ def markdown_report(res: dict, plot_path: str | None = None, doc_path: str | Non
         out += ["> **`--tiny` run: toy-size models, the numbers below are meaningless.**", ""]
     out += ["## Machine and settings", "",
             f"- CPU: {m.get('cpu_model')} ({m.get('cpu_count')} logical cores visible, AMX-bf16: "
-            f"{m.get('amx_bf16')}), RAM {m.get('ram_gib')} GiB, 1-min load average at start / end "
+            f"{m.get('amx_bf16')}), RAM {m.get('ram_gib')} GiB, cores busy before the start "
+            f"{m.get('cpu_busy_cores_start')}, 1-min load average at start / end "
             f"{m.get('load_avg_1m')} / {m.get('load_avg_1m_end')}; CUDA: {m.get('cuda')}",
             f"- torch {m.get('torch')}, transformers {m.get('transformers')}, lerobot {m.get('lerobot')}, "
             f"diffusers {m.get('diffusers')}, Python {m.get('python')}",
@@ -138,6 +139,9 @@ def markdown_report(res: dict, plot_path: str | None = None, doc_path: str | Non
         for part, st in fp["modules"].items():
             out.append(f"| {part} alone | {_ms(st['median'])} | {_ms(st['p90'])} |")
         out.append(f"| sum of the modules | {_ms(fp['modules_floor_s'])} | |")
+        for attention_ab, st in (fp.get("attention_ab") or {}).items():
+            out.append(f"| whole call, denoiser switched to {attention_ab} attention (same rounds) | "
+                       f"{_ms(st['median'])} | {_ms(st['p90'])} |")
     for attention, prof in (hier.get("low_level_profiles") or {}).items():
         out += ["", f"### Profile of the low-level call, {attention} attention (torch.profiler, {prof['calls']} "
                 "calls, top operators by self CPU time)", "", "```", prof["table"].rstrip(), "```"]

@@ -149,6 +149,26 @@ class PeakRSS:
                 "rss_delta_mb": round(self.delta_mb, 1)}
 
 
+def cpu_busy_cores(interval_s: float = 2.0) -> float | None:
+    """Cores kept busy by anything on the machine over the next `interval_s` (from /proc/stat; None
+    where it is unreadable). Unlike the 1-min load average it does not still count a run that just ended."""
+    def sample():
+        with open("/proc/stat") as f:
+            fields = [int(x) for x in f.readline().split()[1:]]
+        idle = fields[3] + (fields[4] if len(fields) > 4 else 0)  # idle + iowait
+        return sum(fields[:8]), idle  # user..steal; guest time is already inside user
+
+    try:
+        total0, idle0 = sample()
+        time.sleep(interval_s)
+        total1, idle1 = sample()
+    except (OSError, ValueError, IndexError):
+        return None
+    if total1 <= total0:
+        return None
+    return round((os.cpu_count() or 1) * (1 - (idle1 - idle0) / (total1 - total0)), 2)
+
+
 def machine_info() -> dict:
     """CPU model, core counts, RAM, library versions: what the docs table says it ran on."""
     info = {"platform": platform.platform(), "python": platform.python_version(),
@@ -170,6 +190,7 @@ def machine_info() -> dict:
         info["load_avg_1m"] = round(os.getloadavg()[0], 2)
     except (ImportError, OSError):
         pass
+    info["cpu_busy_cores_start"] = cpu_busy_cores()  # measured before this run starts: others' work alone
     for mod in ("transformers", "lerobot", "diffusers"):
         try:
             info[mod] = __import__(mod).__version__
