@@ -156,9 +156,9 @@ def test_cli_tiny_end_to_end(tmp_path):
     ab = hier["floor_parts"]["attention_ab"]  # the prefix/full ratio's two sides, timed in the same rounds
     assert {k: v["n"] for k, v in ab.items()} == {"full": 3, "prefix": 3}
     assert res["ratios"]["low_level_prefix_vs_full"] == pytest.approx(ab["prefix"]["median"] / ab["full"]["median"])
-    assert "denoiser switched to prefix attention" in md.read_text()
     md_text = md.read_text()
     assert "p99 ms" in md_text and "modules, prefix attention" in md_text
+    assert "denoiser switched to prefix attention" in md_text
     tr = hier["training"]
     assert _pos(tr["stage2_cached"]["samples_per_s"]) and _pos(tr["stage2_no_cache"]["samples_per_s"])
     assert tr["cache_build"]["path"] and os.path.isfile(tr["cache_build"]["path"])

@@ -120,7 +120,7 @@ def compute_ratios(res: dict) -> dict:
 
 def run(args) -> dict:
     from lerobot_hiervla.bench import baselines as B
-    from lerobot_hiervla.bench.timing import machine_info, max_rss_mb, set_threads
+    from lerobot_hiervla.bench.timing import cpu_busy_cores, machine_info, max_rss_mb, set_threads
 
     def log(msg: str):
         print(msg, flush=True)
@@ -136,7 +136,8 @@ def run(args) -> dict:
     work = Path(args.workdir or tempfile.mkdtemp(prefix="hiervla-bench-"))
     vlm = B.ensure_vlm_folder(work / ("tiny_vlm" if args.tiny else "smolvlm2_500m_config"), tiny=args.tiny)
     res: dict = {
-        "machine": machine_info(),
+        # Sampled before any model is built: others' work alone.
+        "machine": {**machine_info(), "cpu_busy_cores_start": cpu_busy_cores()},
         "settings": {"quick": args.quick, "tiny": args.tiny, "dtype": args.dtype, **threads, "batch_size": 1,
                      "cameras": f"2 x {image_size}x{image_size}", "state_dim": 8, "action_dim": 7,
                      "vlm": "tiny SmolVLM (smoke test)" if args.tiny else
@@ -207,8 +208,8 @@ def busy_warning(load_start: float, load_end: float, threads: int) -> str | None
     others = max(load_start, load_end - threads)
     if others > 0.5 * cores:
         return (f"machine busy: others' load up to {others:.2f} on {cores} cores ({load_start} cores busy at the "
-                f"start; 1-min load {load_end} at the end incl. this run's {threads} threads); contended timings are inflated (small kernels "
-                "worst), so re-run on a quiet machine before quoting numbers")
+                f"start; 1-min load {load_end} at the end incl. this run's {threads} threads); contended timings "
+                "are inflated (small kernels worst), so re-run on a quiet machine before quoting numbers")
     return None
 
 

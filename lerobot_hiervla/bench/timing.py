@@ -190,7 +190,6 @@ def machine_info() -> dict:
         info["load_avg_1m"] = round(os.getloadavg()[0], 2)
     except (ImportError, OSError):
         pass
-    info["cpu_busy_cores_start"] = cpu_busy_cores()  # measured before this run starts: others' work alone
     for mod in ("transformers", "lerobot", "diffusers"):
         try:
             info[mod] = __import__(mod).__version__
