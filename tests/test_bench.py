@@ -129,15 +129,25 @@ def test_cli_tiny_end_to_end(tmp_path):
     for name, pol in pols.items():
         assert pol["inference"], name
         for setting, r in pol["inference"].items():
-            for stat in ("median_s", "p90_s", "mean_s", "rss_peak_mb"):
+            # RSS is sampled per setting only when it runs alone (not in the interleaved rounds)
+            for stat in ("median_s", "p90_s", "mean_s") + (() if r.get("timing") else ("rss_peak_mb",)):
                 assert _pos(r[stat]), (name, setting, stat, r[stat])
             assert r["min_s"] <= r["median_s"] <= r["max_s"] and r["p90_s"] <= r["max_s"] + 1e-12
             # the timed window covers whole backbone periods, so the call count is exact
             assert r["backbone_calls_timed"] == r["n_steps"] // r["period"], (name, setting)
     hier = pols["hiervla"]
     h10 = hier["inference"]["H=10,n_action_steps=1"]
-    assert h10["n_steps"] >= 3 * 10 and h10["vlm_calls_episode"] == (h10["n_steps"] + h10["n_warmup"]) // 10
+    # one VLM call per started horizon (warm-up included), one low-level call per step (the probes excluded)
+    assert h10["n_steps"] >= 3 * 10 and h10["vlm_calls_episode"] == -(-(h10["n_steps"] + h10["n_warmup"]) // 10)
     assert h10["low_level_calls_episode"] == h10["n_steps"] + h10["n_warmup"]
+    inter = hier["interleaved"]  # the headline settings, SmolVLA and the probes, timed in the same rounds
+    smol = inter["peers"]["smolvla,n_action_steps=1"]
+    assert smol["n_steps"] == inter["rounds"] == 3 and smol["backbone_calls_timed"] == 3
+    assert {k: v["n"] for k, v in inter["probes"].items()} == {"low_level": 3, "vlm": 3}
+    assert res["ratios"]["step_latency_vs_smolvla"] == pytest.approx(h10["median_s"] / smol["median_s"])
+    assert res["ratios"]["p99_step_vs_low_level_median"] == pytest.approx(
+        hier["inference"]["H=10,n_action_steps=1,prefetch=2"]["p99_s"] / inter["probes"]["low_level"]["median"])
+    assert hier["floor"]["H=10"]["source"] == "interleaved probes"
     assert hier["inference"]["H=10,n_action_steps=10"]["low_level_calls_episode"] == 4
     assert set(hier["floor"]) == {"H=1", "H=5", "H=10"} and all(_pos(f["floor_s"]) for f in hier["floor"].values())
     for k in ("p99_step_vs_low_level_median", "low_level_vs_modules_floor", "low_level_prefix_vs_full"):
@@ -148,7 +158,8 @@ def test_cli_tiny_end_to_end(tmp_path):
         r = hier["inference"][key]
         assert r["settings"] == {"skill_prefetch_steps": prefetch, "low_level_attention": attention}
         assert r["p90_s"] <= r["p99_s"] <= r["max_s"] + 1e-12
-        assert r["vlm_calls_episode"] == (r["n_steps"] + r["n_warmup"]) // 10  # prefetch keeps ceil(T / H)
+        assert r["vlm_calls_episode"] == -(-(r["n_steps"] + r["n_warmup"]) // 10)  # prefetch keeps ceil(T / H)
+        assert r["low_level_calls_episode"] == r["n_steps"] + r["n_warmup"]
     for attention in ("full", "prefix"):
         fp = hier["floor_parts_by_attention"][attention]
         assert set(fp["modules"]) == {"waypoint_decoder", "condition", "denoiser"}

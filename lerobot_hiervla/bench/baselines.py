@@ -185,6 +185,14 @@ class CallCounter:
         setattr(self.obj, self.name, self._orig)
 
 
+def control_step(policy, pre: Callable | None, post: Callable | None, obs: dict, dtype: str = "fp32"):
+    """One control step as `lerobot-eval` runs it: `post(policy.select_action(pre(obs)))` under inference_mode."""
+    with torch.inference_mode(), autocast_ctx(dtype):
+        batch = pre(obs) if pre is not None else obs
+        action = policy.select_action(batch)
+        return post(action) if post is not None else action
+
+
 def closed_loop(policy, pre: Callable | None, post: Callable | None, observations: list[dict], n_steps: int,
                 n_warmup: int, dtype: str = "fp32", counter: Callable[[], int] | None = None,
                 period: int = 1, episode_len: int = 300) -> dict:
@@ -204,13 +212,7 @@ def closed_loop(policy, pre: Callable | None, post: Callable | None, observation
     n_obs = len(observations)
 
     def step(i: int):
-        obs = observations[(i + n_warmup) % n_obs]
-        with torch.inference_mode(), autocast_ctx(dtype):
-            batch = pre(obs) if pre is not None else obs
-            action = policy.select_action(batch)
-            if post is not None:
-                action = post(action)
-        return action
+        return control_step(policy, pre, post, observations[(i + n_warmup) % n_obs], dtype)
 
     with PeakRSS() as mem:
         for i in range(-n_warmup, 0):
@@ -224,6 +226,57 @@ def closed_loop(policy, pre: Callable | None, post: Callable | None, observation
            "backbone_calls_warmup": mid - start, "backbone_calls_timed": end - mid,
            "backbone_calls_per_episode": math.ceil(episode_len / period), "episode_len": episode_len}
     out.update(mem.to_dict())
+    return out
+
+
+def interleaved_closed_loops(runners: dict[str, dict], observations: list[dict], n_rounds: int,
+                             probes: dict[str, tuple[Callable[[], object], int]] | None = None,
+                             episode_len: int = 300) -> dict:
+    """Several closed loops advanced in turn, so the two sides of a ratio between them (or between a loop and a
+    call timed alone) see the same machine load: the machine's speed drifts by 10 % and more over minutes.
+
+    runner: {"policy", "pre", "post", "warmup_steps", "steps_per_round", "period", "counter" (backbone calls
+    so far, optional), "dtype"}. After every runner's `warmup_steps` untimed steps from `reset()`, each round
+    runs `steps_per_round` timed steps of every runner (the order rotates each round, so none always runs
+    first, right after another's work), then each probe `(fn, every)` once, timed alone, in rounds where
+    `round % every == 0`. A runner that starts background work (skill prefetch) must end its rounds where none
+    is pending, so it never overlaps another runner's steps: warm-up and round lengths are chosen for that.
+
+    Returns {"runners": {name: closed_loop's keys, without rss}, "probes": {name: summarize dict}, "rounds"}.
+    """
+    names, probes = list(runners), probes or {}
+    times: dict[str, list[float]] = {n: [] for n in names}
+    probe_times: dict[str, list[float]] = {n: [] for n in probes}
+    steps, calls = dict.fromkeys(names, 0), {}
+    for name in names:
+        r = runners[name]
+        r["policy"].reset()
+        for _ in range(r["warmup_steps"]):
+            control_step(r["policy"], r["pre"], r["post"], observations[steps[name] % len(observations)], r["dtype"])
+            steps[name] += 1
+        calls[name] = r["counter"]() if r.get("counter") else 0
+    for rnd in range(n_rounds):
+        for name in names[rnd % len(names):] + names[: rnd % len(names)]:
+            r = runners[name]
+            for _ in range(r["steps_per_round"]):
+                obs = observations[steps[name] % len(observations)]
+                times[name] += time_calls(lambda _: control_step(r["policy"], r["pre"], r["post"], obs, r["dtype"]),
+                                          1, n_warmup=0)
+                steps[name] += 1
+        for name, (fn, every) in probes.items():
+            if rnd % every == 0:
+                probe_times[name] += time_calls(lambda _: fn(), 1, n_warmup=0)
+    out = {"runners": {}, "probes": {n: summarize(xs).to_dict() for n, xs in probe_times.items() if xs},
+           "rounds": n_rounds}
+    for name in names:
+        r, s = runners[name], summarize(times[name])
+        end = r["counter"]() if r.get("counter") else 0
+        out["runners"][name] = {
+            "median_s": s.median, "p90_s": s.p90, "p99_s": s.p99, "mean_s": s.mean, "min_s": s.min, "max_s": s.max,
+            "n_steps": len(times[name]), "n_warmup": r["warmup_steps"], "period": r["period"],
+            "backbone_calls_timed": end - calls[name],
+            "backbone_calls_per_episode": math.ceil(episode_len / r["period"]), "episode_len": episode_len,
+            "timing": f"interleaved with {len(names) - 1} other loops, {r['steps_per_round']} steps per round"}
     return out
 
 
@@ -305,6 +358,16 @@ def bench_smolvla(vlm_folder, features, plan: dict, dtype: str = "fp32", tiny: b
         del policy, pre, post, counter
         gc.collect()
     return res
+
+
+def smolvla_runner(vlm_folder, features, tiny: bool = False, dtype: str = "fp32") -> dict:
+    """SmolVLA at n_action_steps=1 (a VLM call every step) as an `interleaved_closed_loops` runner: one warm-up
+    step, then one timed step per round."""
+    policy, pre, post = build_smolvla(vlm_folder, features, n_action_steps=1, num_vlm_layers=4 if tiny else 16,
+                                      image_size=64 if tiny else 512)
+    counter = CallCounter(policy.model, "sample_actions")
+    return {"name": "smolvla,n_action_steps=1", "policy": policy, "pre": pre, "post": post, "warmup_steps": 1,
+            "steps_per_round": 1, "period": 1, "counter": lambda: counter.count, "dtype": dtype}
 
 
 def bench_diffusion(features, plan: dict, scheduler: str = "DDPM", num_inference_steps: int | None = None,

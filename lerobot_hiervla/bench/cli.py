@@ -42,14 +42,14 @@ def make_plan(quick: bool, tiny: bool) -> dict:
                 # has the same shapes, so kernels and allocator are already warm).
                 "diffusion_ddpm100": {**base, "chunks": {1: 2}, "train_iters": 0, "warmup_chunks": 0},
                 "hiervla": {**base, "horizons": [5, 10, 20, 50], "horizons_timed": 3, "n_action_steps": [1, 10],
-                            "long_horizons_timed": 30, "train_iters": 10, "floor_iters": 100, "floor_vlm_iters": 20,
+                            "interleaved_rounds": 30, "train_iters": 10, "floor_iters": 100, "floor_vlm_iters": 20,
                             "cache_frames": 16,
                             "prefetch_steps": 9}}
     return {"smolvla": {**base, "chunks": {1: 20, 10: 10}, "train_iters": 5},
             "diffusion_ddim10": {**base, "chunks": {1: 20, 10: 10}, "train_iters": 8},
             "diffusion_ddpm100": {**base, "chunks": {1: 5, 10: 3}, "train_iters": 0},
             "hiervla": {**base, "horizons": [5, 10, 20, 50], "horizons_timed": 6, "n_action_steps": [1, 10],
-                        "long_horizons_timed": 60, "train_iters": 30, "floor_iters": 200, "floor_vlm_iters": 40,
+                        "interleaved_rounds": 60, "train_iters": 30, "floor_iters": 200, "floor_vlm_iters": 40,
                         "cache_frames": 64,
                         "prefetch_steps": 9}}
 
@@ -65,7 +65,9 @@ def _get(d: dict, *path, default=None):
 def compute_ratios(res: dict) -> dict:
     """The three target ratios (+ mean-based companions). Missing inputs give None, never a made-up number."""
     pol = res["policies"]
-    smol_step = _get(pol, "smolvla", "inference", "n_action_steps=1")
+    # SmolVLA timed in the same rounds as HierVLA when available (older JSONs: its own episode)
+    smol_step = (_get(pol, "hiervla", "interleaved", "peers", "smolvla,n_action_steps=1")
+                 or _get(pol, "smolvla", "inference", "n_action_steps=1"))
     hier_step = _get(pol, "hiervla", "inference", "H=10,n_action_steps=1")
     floor = _get(pol, "hiervla", "floor", "H=10")
     smol_train = _get(pol, "smolvla", "training", "samples_per_s")
@@ -85,7 +87,9 @@ def compute_ratios(res: dict) -> dict:
         "step_latency_vs_floor": div(_get(hier_step or {}, "mean_s"), _get(floor or {}, "floor_s")),
         "step_latency_vs_floor_median": div(_get(hier_step or {}, "median_s"), _get(floor or {}, "floor_s")),
         "stage2_samples_per_s_vs_smolvla": div(hier_train, smol_train),
-        "p99_step_vs_low_level_median": div(_get(prefetch or {}, "p99_s"), _get(parts, "low_level", "median")),
+        "p99_step_vs_low_level_median": div(_get(prefetch or {}, "p99_s"),
+                                            _get(pol, "hiervla", "interleaved", "probes", "low_level", "median")
+                                            or _get(parts, "low_level", "median")),
         "low_level_vs_modules_floor": div(_get(parts, "low_level", "median"), parts.get("modules_floor_s")),
         # Both sides timed on one policy in the same rounds when available (older JSONs: two separate floors).
         "low_level_prefix_vs_full": div(_get(parts, "attention_ab", "prefix", "median"),
@@ -94,14 +98,15 @@ def compute_ratios(res: dict) -> dict:
     }
     ratios["statistics"] = {
         "step_latency_vs_smolvla": "median per-step latency, HierVLA (skill_horizon=10, n_action_steps=1) / "
-                                   "SmolVLA (n_action_steps=1)",
+                                   "SmolVLA (n_action_steps=1), the two loops timed in turn in the same rounds",
         "step_latency_vs_smolvla_mean": "same, mean per-step latency (amortised VLM cost)",
-        "step_latency_vs_floor": "HierVLA mean per-step latency / (low-level mean + VLM mean / skill_horizon)",
+        "step_latency_vs_floor": "HierVLA mean per-step latency / (low-level mean + VLM mean / skill_horizon), "
+                                 "the low-level call and the VLM query timed alone between the loop's rounds",
         "step_latency_vs_floor_median": "HierVLA median per-step latency / the same floor",
         "stage2_samples_per_s_vs_smolvla": "HierVLA stage-2 (skill cache) training samples/s / SmolVLA's, "
                                            "batch 8, mean over timed optimizer steps",
         "p99_step_vs_low_level_median": "p99 per-step latency with skill prefetch on (skill_horizon=10, "
-                                        "n_action_steps=1) / median low-level call timed alone",
+                                        "n_action_steps=1) / median low-level call timed alone between the loop's rounds",
         "low_level_vs_modules_floor": "median low-level call / sum of the medians of its modules timed alone "
                                       "(waypoint decoder, conditioning incl. wrist encoder, all denoiser steps), "
                                       "interleaved in one loop",
@@ -161,8 +166,11 @@ def run(args) -> dict:
         try:
             from lerobot_hiervla.bench.hiervla import bench_hiervla
 
+            # SmolVLA at n_action_steps=1 runs in the same rounds as HierVLA's headline settings (their ratio)
+            peer = None if "smolvla" in skip else (lambda: B.smolvla_runner(vlm, features, tiny=args.tiny,
+                                                                              dtype=args.dtype))
             res["policies"]["hiervla"] = bench_hiervla(vlm, features, plan["hiervla"], dtype=args.dtype,
-                                                       tiny=args.tiny, workdir=work, log=log)
+                                                       tiny=args.tiny, workdir=work, log=log, peer=peer)
         except ImportError as e:
             res["skipped"]["hiervla"] = f"HierVLA policy not importable: {e}"
             log(f"  skipped: {e}")

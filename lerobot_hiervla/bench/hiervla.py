@@ -8,6 +8,9 @@ What is measured, all with the policy's own pre/post-processors (`make_hiervla_p
   * closed loop, per skill_horizon H in `plan["horizons"]` (n_action_steps=1) plus H=10 with
     n_action_steps=10, H=10 with `inference_dtype="bfloat16"` (fast path) and H=1 (the VLM-every-step
     loop the coarse rate is compared with): warm-up = one horizon, timed = `horizons_timed` horizons;
+  * the headline settings at H=10, n_action_steps=1 (plain, skill prefetch, prefix attention, both) and
+    SmolVLA at n_action_steps=1, timed in turn in the same rounds (one horizon each per round), with the
+    low-level call and the VLM query timed alone between rounds: their ratios share the machine's load;
   * the floor: the policy's own low-level call (`_low_level_chunk`: waypoint decoder + wrist encoder +
     Euler steps) and its own VLM query (`_query_skill`: VLM + skill encoder), each timed alone;
   * stage 2 (`stage="control"`, high level frozen from a stage-1 checkpoint saved here) on a synthetic
@@ -24,7 +27,13 @@ from pathlib import Path
 
 import torch
 
-from lerobot_hiervla.bench.baselines import closed_loop, dummy_stats, make_observations, train_loop
+from lerobot_hiervla.bench.baselines import (
+    closed_loop,
+    dummy_stats,
+    interleaved_closed_loops,
+    make_observations,
+    train_loop,
+)
 from lerobot_hiervla.bench.timing import PeakRSS, param_count, summarize, time_calls
 
 
@@ -229,9 +238,16 @@ def bench_stage2(vlm_folder, features, plan: dict, tiny: bool, work: Path, log: 
 
 
 def bench_hiervla(vlm_folder, features, plan: dict, dtype: str = "fp32", tiny: bool = False,
-                  workdir: Path | None = None, log: Callable[[str], None] = print) -> dict:
+                  workdir: Path | None = None, log: Callable[[str], None] = print,
+                  peer: Callable[[], dict] | None = None) -> dict:
     """All HierVLA numbers. `plan`: horizons, horizons_timed, n_action_steps, floor_iters, train_iters,
-    train_warmup, train_batch, cache_frames, episode_len. Returns the dict stored under policies.hiervla."""
+    train_warmup, train_batch, cache_frames, episode_len, interleaved_rounds. Returns the dict stored under
+    policies.hiervla.
+
+    The headline settings (H=10, n_action_steps=1: plain, prefetch, prefix attention, both) are timed in
+    `interleaved_rounds` rounds of one horizon each, in turn with `peer()` (an `interleaved_closed_loops`
+    runner, SmolVLA at n_action_steps=1 from the CLI) and with the low-level call and the VLM query timed
+    alone: every ratio between them reads numbers taken under the same machine load."""
     work = Path(workdir or ".")
     inf_dtype = "bfloat16" if dtype == "bf16" else "float32"
     obs = make_observations(4, features[0], batch_size=1, seed=1)
@@ -247,8 +263,8 @@ def bench_hiervla(vlm_folder, features, plan: dict, dtype: str = "fp32", tiny: b
     # The control loop that does not wait for the VLM, and the low level that caches its conditioning.
     settings += [(10, 1, inf_dtype, {"skill_prefetch_steps": k}), (10, 1, inf_dtype, {"low_level_attention": "prefix"}),
                  (10, 1, inf_dtype, {"skill_prefetch_steps": k, "low_level_attention": "prefix"})]
-    long_timed = plan.get("long_horizons_timed", plan["horizons_timed"])
     res["floor_parts_by_attention"] = {}
+    headline: dict[str, tuple] = {}  # key -> (policy, pre, post): kept for the interleaved rounds below
     for h, n_act, idt, extra in settings:
         cfg = hiervla_config(vlm_folder, features, h, n_action_steps=n_act, tiny=tiny, inference_dtype=idt, **extra)
         policy, pre, post, build_s = build_hiervla(cfg, stats)
@@ -256,17 +272,17 @@ def bench_hiervla(vlm_folder, features, plan: dict, dtype: str = "fp32", tiny: b
         key = (f"H={h},n_action_steps={n_act}" + (",bf16" if idt != inf_dtype else "")
                + (f",prefetch={extra['skill_prefetch_steps']}" if "skill_prefetch_steps" in extra else "")
                + (",prefix" if extra.get("low_level_attention") == "prefix" else ""))
-        # The settings the headline ratios read are timed over >= 300 steps; the others over a few horizons.
-        timed = long_timed if h == 10 and n_act == 1 and idt == inf_dtype else plan["horizons_timed"]
-        p = dict(plan, horizons_timed=2 if h == 1 else timed)
-        r = _episode(policy, pre, post, obs, h, n_act, p)
-        r["settings"] = {"skill_prefetch_steps": cfg.skill_prefetch_steps,
-                         "low_level_attention": cfg.low_level_attention}
-        res["inference"][key] = r
-        log(f"  hiervla {key}: median {r['median_s']*1e3:.1f} ms  p90 {r['p90_s']*1e3:.1f}  p99 {r['p99_s']*1e3:.0f}"
-            f"  max {r['max_s']*1e3:.0f}  mean {r['mean_s']*1e3:.1f} ms/step over {r['n_steps']} steps, VLM calls "
-            f"{r['backbone_calls_timed']}")
-        if h == 10 and n_act == 1 and idt == inf_dtype and "skill_prefetch_steps" not in extra:
+        is_headline = h == 10 and n_act == 1 and idt == inf_dtype
+        if is_headline:
+            headline[key] = (policy, pre, post)
+        else:  # the horizon sweep and the other settings: a few horizons each, one after another
+            r = _episode(policy, pre, post, obs, h, n_act, dict(plan, horizons_timed=2 if h == 1
+                                                                  else plan["horizons_timed"]))
+            r["settings"] = {"skill_prefetch_steps": cfg.skill_prefetch_steps,
+                             "low_level_attention": cfg.low_level_attention}
+            res["inference"][key] = r
+            _log_steps(log, f"hiervla {key}", r)
+        if is_headline and "skill_prefetch_steps" not in extra:
             full = cfg.low_level_attention == "full"  # the VLM query is the same with either low level
             floor = measure_floor(policy, pre, obs, plan["floor_iters"], with_vlm=full,
                                   vlm_iters=plan.get("floor_vlm_iters"), attention_ab=full)
@@ -282,15 +298,78 @@ def bench_hiervla(vlm_folder, features, plan: dict, dtype: str = "fp32", tiny: b
                     "calls": 10, "table": profile_low_level(policy, pre, obs)}
         del policy, pre, post
         gc.collect()
+    probes = _interleaved_headline(res, headline, obs, plan, peer, log)
+    del headline
+    gc.collect()
     floor = res.get("floor_parts")
-    if floor is not None:
-        ll, vlm = floor["low_level"]["mean"], floor["vlm"]["mean"]
+    if probes.get("low_level") and probes.get("vlm"):  # timed in the same rounds as the closed loops
+        ll, vlm, source = probes["low_level"]["mean"], probes["vlm"]["mean"], "interleaved probes"
+    elif floor is not None:
+        ll, vlm, source = floor["low_level"]["mean"], floor["vlm"]["mean"], "floor_parts"
+    else:
+        ll = None
+    if ll is not None:
         for h in sorted({1, *plan["horizons"]}):
-            res["floor"][f"H={h}"] = {"skill_horizon": h, "low_level_s": ll, "vlm_s": vlm, "floor_s": ll + vlm / h}
+            res["floor"][f"H={h}"] = {"skill_horizon": h, "low_level_s": ll, "vlm_s": vlm, "floor_s": ll + vlm / h,
+                                      "source": source}
     res["training"] = bench_stage2(vlm_folder, features, plan, tiny, work, log)
     res["fast_paths"] = fast_path_summary(res)
     res["fast_path_values"] = fast_path_values(res)
     return res
+
+
+def _log_steps(log: Callable[[str], None], name: str, r: dict) -> None:
+    log(f"  {name}: median {r['median_s']*1e3:.1f} ms  p90 {r['p90_s']*1e3:.1f}  p99 {r['p99_s']*1e3:.0f}"
+        f"  max {r['max_s']*1e3:.0f}  mean {r['mean_s']*1e3:.1f} ms/step over {r['n_steps']} steps, backbone calls "
+        f"{r['backbone_calls_timed']}")
+
+
+def _interleaved_headline(res: dict, headline: dict, obs: list[dict], plan: dict,
+                          peer: Callable[[], dict] | None, log: Callable[[str], None]) -> dict:
+    """Time the headline settings (and the peer) in turn, one horizon per round; writes res["inference"][key]
+    and res["interleaved"]. Returns the probes' stats: the low-level call and the VLM query (+ skill encoder)
+    timed alone between rounds, on the plain setting's policy (probes advance its noise generator only)."""
+    if not headline:
+        return {}
+    runners = {}
+    for key, (policy, pre, post) in headline.items():
+        h = policy.config.skill_horizon
+        policy.reset_counters()
+        # Warm-up: the first horizon and the next boundary step; each round then ends on a boundary step,
+        # where no prefetch is pending (the next one starts at step H - K), so no query overlaps another loop.
+        runners[key] = {"policy": policy, "pre": pre, "post": post, "warmup_steps": h + 1, "steps_per_round": h,
+                        "period": h, "counter": (lambda p=policy: p.vlm_calls), "dtype": "fp32"}
+    peer_runner = peer() if peer is not None else None
+    if peer_runner is not None:
+        runners[peer_runner.pop("name")] = peer_runner
+    base_key = next(iter(headline))
+    base, base_pre, _ = headline[base_key]
+    batch = base_pre(obs[0])
+    probes = {"low_level": (lambda: base._low_level_chunk(batch, 1), 1),
+              "vlm": (lambda: base._compute_skill(batch), plan.get("interleaved_vlm_every", 1))}
+    rounds = plan.get("interleaved_rounds", plan["horizons_timed"])
+    log(f"  interleaved: {len(runners)} loops x {rounds} rounds, probes {sorted(probes)}")
+    with torch.inference_mode():
+        out = interleaved_closed_loops(runners, obs, rounds, probes=probes, episode_len=plan["episode_len"])
+    for key, (policy, _, _) in headline.items():
+        r = out["runners"][key]
+        r["vlm_calls_per_episode"] = r["backbone_calls_per_episode"]
+        r["skill_horizon"], r["n_action_steps"] = policy.config.skill_horizon, policy.config.n_action_steps
+        r["inference_dtype"] = policy.config.inference_dtype
+        r["settings"] = {"skill_prefetch_steps": policy.config.skill_prefetch_steps,
+                         "low_level_attention": policy.config.low_level_attention}
+        r["vlm_calls_episode"] = policy.vlm_calls  # warm-up + timed; the probes do not count
+        # the low-level probe runs on the plain setting's policy, once per round
+        r["low_level_calls_episode"] = policy.low_level_calls - (rounds if key == base_key else 0)
+        res["inference"][key] = r
+        _log_steps(log, f"hiervla {key}", r)
+    if peer_runner is not None:
+        _log_steps(log, list(runners)[-1], list(out["runners"].values())[-1])
+    for name, p in out["probes"].items():
+        log(f"  probe {name} alone: median {p['median']*1e3:.1f} ms, mean {p['mean']*1e3:.1f} ms")
+    res["interleaved"] = {"rounds": rounds, "probes": out["probes"], "peers": {
+        k: v for k, v in out["runners"].items() if k not in headline}}
+    return out["probes"]
 
 
 def fast_path_values(res: dict) -> dict:

@@ -49,8 +49,15 @@ def inference_rows(res: dict) -> list[tuple]:
     for name, pol in res["policies"].items():
         for setting, r in (pol.get("inference") or {}).items():
             calls = r.get("vlm_calls_per_episode", r.get("backbone_calls_per_episode"))
-            rows.append((pol.get("name", name), setting, r["median_s"], r["p90_s"], r.get("p99_s"), r.get("max_s"),
-                         r["mean_s"], r.get("n_steps"), calls, r.get("rss_peak_mb")))
+            rows.append((pol.get("name", name), setting + (" *" if r.get("timing") else ""), r["median_s"],
+                         r["p90_s"], r.get("p99_s"), r.get("max_s"), r["mean_s"], r.get("n_steps"), calls,
+                         r.get("rss_peak_mb")))
+    peers = ((res["policies"].get("hiervla") or {}).get("interleaved") or {}).get("peers") or {}
+    for key, r in peers.items():  # timed in HierVLA's interleaved rounds: "smolvla,n_action_steps=1"
+        name, setting = key.split(",", 1)
+        label = res["policies"].get(name, {}).get("name", name)
+        rows.append((label, setting + " *", r["median_s"], r["p90_s"], r.get("p99_s"), r.get("max_s"), r["mean_s"],
+                     r.get("n_steps"), r.get("backbone_calls_per_episode"), None))
     return rows
 
 
@@ -90,6 +97,13 @@ def markdown_report(res: dict, plot_path: str | None = None, doc_path: str | Non
     for name, setting, med, p90, p99, mx, mean, n, calls, rss in inference_rows(res):
         out.append(f"| {name} | {setting} | {_ms(med)} | {_ms(p90)} | {_ms(p99)} | {_ms(mx)} | {_ms(mean)} | {n} "
                    f"| {calls} | {_f(rss, 5)} |")
+    inter = (res["policies"].get("hiervla") or {}).get("interleaved")
+    if inter:
+        out += ["", f"\\* timed in {inter['rounds']} interleaved rounds: each round runs one horizon of every "
+                "HierVLA headline setting and one SmolVLA step, in a rotating order, then times the low-level call "
+                "and the VLM query alone. The ratios between these rows read numbers taken under the same machine "
+                "load (this machine's speed drifts by 10 % and more over minutes). RSS is not sampled per loop "
+                "there, as all of them are in memory at once."]
     out += ["", "HierVLA settings: `prefetch=K` starts the next skill's VLM query in the background K steps "
             "before the horizon ends (`--policy.skill_prefetch_steps=K`); `prefix` is "
             "`--policy.low_level_attention=prefix` (the conditioning's keys/values computed once per low-level "
@@ -122,7 +136,10 @@ def markdown_report(res: dict, plot_path: str | None = None, doc_path: str | Non
             "runs its VLM prefix and 10 expert denoising steps on every step, so its median and mean agree."]
     hier = res["policies"].get("hiervla", {})
     if hier.get("floor"):
-        out += ["", "### HierVLA floor (each part timed separately, mean of repeated calls)", "",
+        source = next(iter(hier["floor"].values())).get("source", "floor_parts")
+        how = ("timed alone between the interleaved rounds" if source == "interleaved probes"
+               else "each part timed separately")
+        out += ["", f"### HierVLA floor ({how}, mean of repeated calls)", "",
                 "| skill_horizon | low level ms | VLM forward ms | floor ms | measured mean ms | measured / floor |",
                 "|---:|---:|---:|---:|---:|---:|"]
         for key, f in hier["floor"].items():
