@@ -103,8 +103,8 @@ class HierVLAPolicy(PreTrainedPolicy):
             # before an episode, so its last one ends here); the hook holds these two, not the policy
             atexit.register(_flush_episodes, self.telemetry, self._episodes)
 
-    def __getstate__(self):  # a lock or a thread pool cannot be copied; a copy gets its own
-        return {k: v for k, v in self.__dict__.items() if k not in ("_counter_lock", "_prefetcher")}
+    def __getstate__(self):  # a lock cannot be copied; a copy gets its own
+        return {k: v for k, v in self.__dict__.items() if k != "_counter_lock"}
 
     def __setstate__(self, state):
         super().__setstate__(state)
@@ -360,13 +360,16 @@ class HierVLAPolicy(PreTrainedPolicy):
             return self._skill(batch).float()
 
     def _prefetch_skill(self, batch) -> None:
-        """Start the next horizon's skill query in the background thread, on a copy of this observation."""
-        if getattr(self, "_prefetcher", None) is None:
-            from concurrent.futures import ThreadPoolExecutor
+        """Start the next horizon's skill query in the background, on a copy of this observation, in a thread
+        that ends with the query. A thread kept for the next query keeps its OpenMP team alive, and with more
+        OpenMP threads than cores every later low-level call on the control thread ran 2-3x slower (2-core
+        CPU: 38 -> 110 ms), the query long finished."""
+        from concurrent.futures import ThreadPoolExecutor
 
-            self._prefetcher = ThreadPoolExecutor(max_workers=1, thread_name_prefix="hiervla-skill")
         obs = {k: (v.clone() if torch.is_tensor(v) else v) for k, v in batch.items()}
-        self.episode.pending = self._prefetcher.submit(self._compute_skill, obs)
+        worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="hiervla-skill")
+        self.episode.pending = worker.submit(self._compute_skill, obs)
+        worker.shutdown(wait=False)  # its thread exits once the query is done
 
     def _denoiser(self):
         if self.config.compile_low_level and self._compiled_denoiser is None:

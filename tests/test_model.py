@@ -1,6 +1,8 @@
 """Policy behaviour: targets, losses, stages, caching, inference counters, save/load, bad input."""
 
 import math
+import threading
+import time
 
 import pytest
 import torch
@@ -436,6 +438,12 @@ def test_skill_prefetch_keeps_the_counters_uses_the_early_observation_and_is_dis
         if t % 4 == 0:
             used.append(policy.episode.z.clone())
     assert policy.vlm_calls == math.ceil(13 / 4)
+    # step 12 took the last prefetched skill: no query thread outlives its query (an idle one slows the
+    # control thread's calls on a CPU, see _prefetch_skill)
+    deadline = time.monotonic() + 10
+    while any(t.name.startswith("hiervla-skill") for t in threading.enumerate()) and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert not [t.name for t in threading.enumerate() if t.name.startswith("hiervla-skill")]
     # queries: step 0 (synchronous), then steps 3, 7, 11 (= H - K of each horizon) for the next horizon
     expected_states = [_obs(cfg, tiny_dataset, frames[t])["observation.state"] for t in (0, 3, 7, 11)]
     assert len(seen) == 4

@@ -151,40 +151,83 @@ def test_the_plan_fits_the_budget_and_pays_the_skill_cache_build_once(tmp_path):
     assert plan_steps(1600.0, 50.8, 40, 0.52) == (40 + int((1600.0 - 50.8 - 30.0) / 0.52 * 0.95), pytest.approx(30.0))
 
 
-def test_a_misjudged_plan_is_corrected_at_the_first_checkpoint(tmp_path):
-    import time
+def _checkpoint(out, step):  # laid out as lerobot-train writes one
+    d = out / "checkpoints" / f"{step:06d}"
+    (d / "pretrained_model").mkdir(parents=True)
+    (d / "training_state").mkdir()
+    (d / "training_state" / "training_step.json").write_text(json.dumps({"step": step}))
+    last = out / "checkpoints" / "last"
+    last.unlink(missing_ok=True)
+    last.symlink_to(d.name)
 
+
+def test_a_misjudged_plan_is_corrected_at_a_checkpoint(tmp_path, monkeypatch):
+    from lerobot_hiervla.study import train as train_mod
     from lerobot_hiervla.study.ledger import Ledger
     from lerobot_hiervla.study.protocol import Layout, Settings
-    from lerobot_hiervla.study.train import Trainer
+    from lerobot_hiervla.study.train import MAX_REPLANS, Trainer
 
+    clock = [10_000.0]
+    monkeypatch.setattr(train_mod.time, "time", lambda: clock[0])
     out = tmp_path / "train"
-
-    def checkpoint(step):  # laid out as lerobot-train writes one
-        d = out / "checkpoints" / f"{step:06d}"
-        (d / "pretrained_model").mkdir(parents=True)
-        (d / "training_state").mkdir()
-        (d / "training_state" / "training_step.json").write_text(json.dumps({"step": step}))
-        last = out / "checkpoints" / "last"
-        last.unlink(missing_ok=True)
-        last.symlink_to(d.name)
-
-    checkpoint(40)  # the calibration's
+    _checkpoint(out, 40)  # the calibration's
     ledger = Ledger(tmp_path / "ledger.jsonl")
     ledger.add(run="r", kind="calibrate", wall_s=60.0)
     trainer = Trainer(Settings(), Layout(tmp_path / "wd"), ledger, say=lambda msg: None)
     state, saved = {"target_steps": 1000, "save_freq": 200, "startup_s": 20.0}, []
-    # The resumed segment began 220 s ago: 20 s of start-up, then 200 steps at 1 s each (the plan assumed less).
-    check = trainer._replan_check("r", out, state, lambda: saved.append(dict(state)), 1000.0, 40, time.time() - 220.0)
+    check = trainer._replan_check("r", out, state, lambda: saved.append(dict(state)), 1000.0, 40, clock[0])
+    clock[0] += 220.0  # 20 s of start-up, then 200 steps at 1 s each (the plan assumed less)
     assert check() is False and not saved  # no checkpoint of this segment yet
-    checkpoint(240)
+    _checkpoint(out, 240)
     assert check() is True  # stop at this checkpoint and resume with the steps that fit
     # 1000 s budget - 60 s calibration - 220 s so far - 20 s start-up of the next segment = 700 s at 1 s/step
-    assert abs(state["target_steps"] - (240 + int(700 * 0.95))) <= 2 and state["planned_steps"] == 1000
-    assert state["measured_step_s"] == pytest.approx(1.0, abs=0.01) and saved[-1]["replanned"]
+    assert state["target_steps"] == 240 + int(700 * 0.95) and state["planned_steps"] == 1000
+    assert state["measured_step_s"] == pytest.approx(1.0) and saved[-1]["replans"] == 1
     assert state["save_freq"] == -(-state["target_steps"] // 5)
-    checkpoint(440)
-    assert check() is False  # once per run
+
+    # The resumed segment: on plan at its first checkpoint, then slower; the pace is the one since the last one.
+    ledger.add(run="r", kind="train", wall_s=220.0)
+    check = trainer._replan_check("r", out, state, lambda: saved.append(dict(state)), 1000.0, 240, clock[0])
+    clock[0] += 220.0
+    _checkpoint(out, 440)
+    assert check() is False and state["target_steps"] == 905  # 440 + 480 s * 0.95 = 896: within 3 %
+    clock[0] += 300.0
+    _checkpoint(out, 640)  # 1.5 s/step since step 440: 1000 - 280 - 520 - 20 = 180 s left
+    assert check() is True and state["target_steps"] == 640 + int(180 / 1.5 * 0.95) and state["replans"] == 2
+    state["replans"] = MAX_REPLANS  # each correction pays a start-up: a bounded number per run
+    check = trainer._replan_check("r", out, state, lambda: None, 1000.0, 640, clock[0])
+    clock[0] += 500.0
+    _checkpoint(out, 700)
+    assert check() is False and state["target_steps"] == 754
+
+
+def test_training_a_cut_lost_after_its_last_checkpoint_is_given_back(tmp_path):
+    from lerobot_hiervla.study.ledger import Ledger
+    from lerobot_hiervla.study.protocol import Layout, Settings
+    from lerobot_hiervla.study.train import Trainer
+
+    ledger = Ledger(tmp_path / "ledger.jsonl")
+    ledger.add(run="r", kind="calibrate", wall_s=60.0)
+    ledger.add(run="r", kind="train", wall_s=1000.0, stopped_at_deadline=True)  # 1060 s spent of 1000
+    trainer = Trainer(Settings(), Layout(tmp_path / "wd"), ledger, say=lambda msg: None)
+    times = {"40": 60.0, "140": 460.0, "240": 860.0}  # 4 s/step; the last checkpoint 200 s before the cut
+    state, saved = {"target_steps": 300, "per_step_s": 3.0, "startup_s": 20.0}, []
+    assert trainer._cut_tail("r", state, times, 240) == (pytest.approx(200.0), 1, "deadline")
+    assert trainer._cut_tail("r", state, times, 260)[0] == 0.0  # a checkpoint of unknown time: nothing
+    trainer._refund_cut_tail("r", state, times, 240, 1000.0, lambda: saved.append(dict(state)))
+    # 1000 + 200 - 1060 - 20 s start-up = 120 s at the measured 4 s/step
+    assert state["refund_s"] == 200.0 and state["target_steps"] == 240 + int(120 / 4.0 * 0.95) and saved
+    trainer._refund_cut_tail("r", state, times, 240, 1000.0, lambda: None)
+    assert state["refund_s"] == 200.0  # a segment is given back once
+    ledger.add(run="r", kind="train", wall_s=150.0, stopped_at_deadline=True)
+    assert trainer._cut_tail("r", state, times, 240)[0] == 0.0  # and a deadline cut once per run
+    ledger.add(run="r", kind="train", wall_s=150.0, interrupted=True)  # the study itself was stopped
+    times["268"] = 1300.0  # 1360 s spent: 60 s after this checkpoint
+    assert trainer._cut_tail("r", state, times, 268) == (pytest.approx(60.0), 3, "interrupted")
+    trainer._refund_cut_tail("r", state, times, 268, 1000.0, lambda: None)
+    assert state["refund_s"] == 260.0 and state["target_steps"] == 268  # not replanned after an interruption
+    ledger.add(run="r", kind="train", wall_s=2.0, interrupted=True)
+    assert trainer._cut_tail("r", state, times, 268)[0] == 0.0  # under a step's time: nothing to give back
 
 
 def test_quick_defaults_yield_to_given_flags():

@@ -197,6 +197,12 @@ def markdown(res: dict, s: Settings, layout: Layout) -> str:
         lines += ["", f"Budget per policy: {60 * s.train_minutes:.0f} s. A run's first segment (a 5-40 step calibration "
                   "that ends with a checkpoint) is never cut short, so a budget below start-up + calibration is "
                   "overrun: the table shows the wall-clock actually spent."]
+        for p, r in res["policies"].items():
+            for run, t in r["training"].items():
+                if t.get("refund_s"):
+                    lines.append(f"- {run}: a cut stopped training {t['refund_s']:.0f} s after its last checkpoint; "
+                                 "that training is in no model, so the time was given back and the run resumed from "
+                                 "the checkpoint (the wall-clock above includes the lost time).")
     if res["nas_sweep"]:
         lines += ["", "## HierVLA, executed low-level steps per chunk (Table II style)", "",
                   "| n_action_steps | success % | episodes | VLM calls / ep |", "|---:|---:|---:|---:|"]

@@ -4,8 +4,12 @@ Turning minutes into steps: each run starts with a short calibration segment (`C
 every step, one checkpoint). Its per-step time and start-up cost give the step count that fits the rest of
 the budget; training then resumes from that checkpoint with `--steps=<target>` (LR schedules are built for
 the target; only the calibration steps ran under a schedule scaled to themselves) and `--save_freq` giving
-`n_checkpoints` checkpoints. A deadline stops the trainer when the budget is spent, keeping the last
-checkpoint. A rerun resumes with `--resume=true --config_path=<run>/train/checkpoints/last/...`.
+`n_checkpoints` checkpoints. At each checkpoint the pace since the previous one is measured; a plan that
+would end more than 3 % away from the budget is corrected there (up to `MAX_REPLANS` restarts). A deadline
+stops the trainer when the budget is spent, keeping the last checkpoint; the training it cut after that
+checkpoint is in no model, so that time is given back once (`refund_s` in the state) and the run resumes
+from the checkpoint with the steps that fit. A rerun resumes with
+`--resume=true --config_path=<run>/train/checkpoints/last/...`.
 
 `<run>/state.json` holds the plan (target steps, save frequency, measured step time) and, once finished,
 `done` with the steps reached; `<run>/checkpoint_times.json` the training wall-clock at which each
@@ -32,6 +36,7 @@ CALIB_STEPS = 40  # 5 with --quick
 CALIB_WARMUP = 15  # calibration steps left out of the step time (first batches, allocator, caches warming up)
 SAFETY = 0.95  # fraction of the remaining budget the step count is planned for
 LOG_FREQ = 25
+MAX_REPLANS = 3  # restarts a run may spend correcting its plan (each pays the start-up again)
 
 
 def checkpoints(out: Path) -> dict[int, Path]:
@@ -97,6 +102,19 @@ def skill_cache_build_s(log: Path) -> float:
     return int(done) / float(rate) if float(rate) > 0 else 0.0
 
 
+def replans(state: dict) -> int:
+    """Plan corrections made so far (older states: a `replanned` flag for the one they allowed)."""
+    return state.get("replans", 1 if state.get("replanned") else 0)
+
+
+def checkpoint_pace(ckpt_times: dict) -> float | None:
+    """Seconds per step between the last two checkpoints (`{step: budget seconds when it appeared}`)."""
+    pts = sorted((int(k), float(v)) for k, v in ckpt_times.items())
+    if len(pts) < 2 or pts[-1][0] <= pts[-2][0]:
+        return None
+    return (pts[-1][1] - pts[-2][1]) / (pts[-1][0] - pts[-2][0])
+
+
 def plan_steps(budget_s: float, calib_wall_s: float, step_now: int, per_step_s: float,
                one_off_s: float = 0.0) -> tuple[int, float]:
     """(target steps, start-up seconds) for the rest of a run's budget after its calibration segment.
@@ -128,11 +146,15 @@ class Trainer:
         run_dir.mkdir(parents=True, exist_ok=True)
         self.ledger.close_open_segment(heartbeat)
         state = json.loads(state_path.read_text()) if state_path.exists() else {}
+        times_path = run_dir / "checkpoint_times.json"
+        ckpt_times = json.loads(times_path.read_text()) if times_path.exists() else {}
+        newest = max(checkpoints(out), default=0)
+        if state.get("done") and state.get("finished_by") == "budget" and self._cut_tail(name, state, ckpt_times,
+                                                                                           newest)[0]:
+            state["done"] = False  # its deadline cut training after the last checkpoint: reopened for the refund
         if state.get("done"):
             self.say(f"[train] {name}: done earlier ({state['steps_reached']} steps, {state['wall_s']:.0f}s), skipped")
             return state
-        times_path = run_dir / "checkpoint_times.json"
-        ckpt_times = json.loads(times_path.read_text()) if times_path.exists() else {}
         env = subprocess_env()
         log = self.L.logs / f"train_{name.replace('/', '_')}.log"
         fixed = self.s.fixed_steps
@@ -168,7 +190,8 @@ class Trainer:
         while True:
             last = last_checkpoint(out)
             step_now = max(checkpoints(out), default=0)
-            remaining = budget_s - self.ledger.wall_s(name)
+            self._refund_cut_tail(name, state, ckpt_times, step_now, budget_s, save_state)
+            remaining = budget_s + state.get("refund_s", 0.0) - self.ledger.wall_s(name)
             target = state.get("target_steps")
             if target is None and last is not None and fixed is None:  # calibrated: plan the rest
                 per_step = step_seconds(log, 0 if self.s.quick else CALIB_WARMUP) or 1.0
@@ -205,8 +228,8 @@ class Trainer:
                         None if fixed else deadline + 120)  # calibration may overrun a tiny budget
                 continue
             self.say(f"[train] {name}: resume at step {step_now}/{target} ({remaining:.0f}s of budget left)")
-            check = None if fixed or state.get("replanned") else self._replan_check(
-                name, out, state, save_state, budget_s, step_now, time.time())
+            check = None if fixed or replans(state) >= MAX_REPLANS else self._replan_check(
+                name, out, state, save_state, budget_s + state.get("refund_s", 0.0), step_now, time.time())
             segment([bin_path("lerobot-train"), "--resume=true", f"--config_path={last / 'train_config.json'}",
                      f"--steps={target}", f"--save_freq={state['save_freq']}", f"--log_freq={LOG_FREQ}"],
                     "train", deadline, check)
@@ -221,29 +244,71 @@ class Trainer:
         return state
 
     def _replan_check(self, name, out, state, save_state, budget_s, first_step, seg_start):
-        """A `stop_when` for the first resumed segment: at its first checkpoint, the steady pace is measured
-        (wall seconds per step since the segment started, less its start-up). If the planned steps would end
-        more than 3 % away from the budget, the segment stops at that checkpoint and resumes with the steps
-        that fit: the calibration's short sample misjudges some runs by 10-20 %, and a run cut by its
-        deadline loses the steps after its last checkpoint and never finishes its LR schedule."""
+        """A `stop_when` for a resumed segment: at each of its checkpoints the pace since the previous one
+        (the first: since the segment started, less its start-up) gives the steps that fit the budget. If the
+        plan is more than 3 % off, the segment stops at that checkpoint and resumes with the steps that fit
+        (at most `MAX_REPLANS` times per run): the calibration's short sample misjudges some runs by 10-40 %,
+        and a run cut by its deadline loses the steps after its last checkpoint and never finishes its LR
+        schedule."""
+        startup = state.get("startup_s", 0.0)
+        seen = {first_step: seg_start + startup}  # step -> when it was reached
+
         def check() -> bool:
-            newer = [step for step in checkpoints(out) if step > first_step]
-            if not newer or state.get("replanned"):
+            newer = sorted(step for step in checkpoints(out) if step > max(seen))
+            if not newer or replans(state) >= MAX_REPLANS:
                 return False
-            ckpt, elapsed = min(newer), time.time() - seg_start
-            pace = max(1e-6, (elapsed - state.get("startup_s", 0.0)) / (ckpt - first_step))
-            left = budget_s - self.ledger.wall_s(name) - elapsed - state.get("startup_s", 0.0)
+            now, prev = time.time(), max(seen)
+            ckpt = newer[-1]
+            pace = max(1e-6, (now - seen[prev]) / (ckpt - prev))
+            seen[ckpt] = now
+            left = budget_s - self.ledger.wall_s(name) - (now - seg_start) - startup
             target = ckpt + max(0, int(left / pace * SAFETY))
             planned = state["target_steps"]
-            state.update(replanned=True, measured_step_s=round(pace, 4))
+            state["measured_step_s"] = round(pace, 4)
             stop = abs(target - planned) > 0.03 * planned
             if stop:
-                state.update(target_steps=target, planned_steps=planned,
+                state.update(target_steps=target, planned_steps=planned, replans=replans(state) + 1,
                              save_freq=max(1, math.ceil(target / self.s.n_checkpoints)))
                 self.say(f"[train] {name}: measured {pace:.3f}s/step at step {ckpt}: {planned} -> {target} steps")
             save_state()
             return stop
         return check
+
+    def _cut_tail(self, name: str, state: dict, ckpt_times: dict, step_now: int) -> tuple[float, int, str]:
+        """(seconds, segment index, "deadline" | "interrupted"): the training that the run's last segment did
+        after its last checkpoint (`step_now`), when that segment was cut (by its deadline, or by the study's
+        end) and no refund was given for it yet; (0, -1, "") otherwise. Deadline cuts are given back once per
+        run; a checkpoint whose time was not recorded (the study died first) gives nothing back."""
+        records = [r for r in self.ledger.records(name) if r.get("kind") in ("calibrate", "train")]
+        if (not records or str(step_now) not in ckpt_times or max(map(int, ckpt_times)) != step_now
+                or len(records) - 1 in state.get("refunded_segments", [])):
+            return 0.0, -1, ""
+        rec = records[-1]
+        kind = "deadline" if rec.get("stopped_at_deadline") else "interrupted" if rec.get("interrupted") else ""
+        if not kind or (kind == "deadline" and state.get("deadline_refunds", 0) >= 1):
+            return 0.0, -1, ""
+        # since the last checkpoint, but no further back than this segment's start (earlier ones were settled)
+        cut = min(self.ledger.wall_s(name) - ckpt_times[str(step_now)], rec["wall_s"])
+        pace = checkpoint_pace(ckpt_times) or state.get("per_step_s") or 0.0
+        return (cut, len(records) - 1, kind) if cut > pace else (0.0, -1, "")
+
+    def _refund_cut_tail(self, name, state, ckpt_times, step_now, budget_s, save_state) -> None:
+        """Give back the budget time a cut segment spent after its last checkpoint (that training is in no
+        model). After a deadline cut the plan was too long for the budget: the steps are planned again."""
+        cut, seg, kind = self._cut_tail(name, state, ckpt_times, step_now)
+        if not cut:
+            return
+        state["refund_s"] = round(state.get("refund_s", 0.0) + cut, 1)
+        state.setdefault("refunded_segments", []).append(seg)
+        msg = f"[train] {name}: a cut ({kind}) lost {cut:.0f}s of training after step {step_now}'s checkpoint; given back"
+        if kind == "deadline" and state.get("target_steps"):
+            state["deadline_refunds"] = state.get("deadline_refunds", 0) + 1
+            pace = checkpoint_pace(ckpt_times) or state.get("measured_step_s") or state["per_step_s"]
+            left = budget_s + state["refund_s"] - self.ledger.wall_s(name) - state.get("startup_s", 0.0)
+            state.update(target_steps=step_now + max(0, int(left / pace * SAFETY)), cut_at_step=step_now)
+            msg += f": {state['target_steps'] - step_now} more steps at {pace:.2f}s/step"
+        save_state()
+        self.say(msg)
 
     # ----------------------------------------------------------------------------------------- policies
     def train_policy(self, policy: str) -> dict:
@@ -273,5 +338,6 @@ def training_summary(layout: Layout, ledger: Ledger, policy: str) -> dict:
         st = json.loads(sp.read_text()) if sp.exists() else {}
         out[n] = {"done": bool(st.get("done")), "steps": st.get("steps_reached"), "target_steps": st.get("target_steps"),
                   "wall_s": round(ledger.wall_s(n), 1), "finished_by": st.get("finished_by"),
-                  "per_step_s": st.get("per_step_s"), "segments": len(ledger.records(n))}
+                  "per_step_s": st.get("per_step_s"), "segments": len(ledger.records(n)),
+                  "refund_s": st.get("refund_s", 0.0)}
     return out
