@@ -367,9 +367,34 @@ class HierVLAPolicy(PreTrainedPolicy):
         from concurrent.futures import ThreadPoolExecutor
 
         obs = {k: (v.clone() if torch.is_tensor(v) else v) for k, v in batch.items()}
+        # On a GPU the query runs on a stream of its own, after the copy above (queued on this thread's
+        # stream), so the low level's kernels keep running beside it.
+        copied = _record_event(self._device)
         worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="hiervla-skill")
-        self.episode.pending = worker.submit(self._compute_skill, obs)
+        self.episode.pending = worker.submit(self._compute_skill_on_side_stream, obs, copied)
         worker.shutdown(wait=False)  # its thread exits once the query is done
+
+    def _compute_skill_on_side_stream(self, batch, ready) -> tuple[Tensor, object]:
+        """(z, event when z is ready) for a prefetch; on a CPU (no streams) the event is None."""
+        if ready is None:
+            return self._compute_skill(batch), None
+        stream = torch.cuda.Stream(device=self._device)
+        stream.wait_event(ready)
+        with torch.cuda.stream(stream):
+            for v in batch.values():
+                if torch.is_tensor(v) and v.is_cuda:
+                    v.record_stream(stream)  # allocated on the control stream, read here
+            z = self._compute_skill(batch)
+            done = _record_event(self._device)
+        return z, done
+
+    def _take_prefetched(self, pending) -> Tensor:
+        z, done = pending.result()  # an error in the background is raised here, in the caller
+        if done is not None:
+            stream = torch.cuda.current_stream(self._device)
+            stream.wait_event(done)
+            z.record_stream(stream)
+        return z
 
     def _denoiser(self):
         if self.config.compile_low_level and self._compiled_denoiser is None:
@@ -417,7 +442,7 @@ class HierVLAPolicy(PreTrainedPolicy):
         if k == 0:
             if episode.pending is not None:  # prefetched K steps ago; waits only if it is still running
                 pending, episode.pending = episode.pending, None
-                episode.z = pending.result()  # an error in the background is raised here, in the caller
+                episode.z = self._take_prefetched(pending)
                 self._count("vlm_calls")
             else:
                 episode.z = self._query_skill(batch)
@@ -448,9 +473,20 @@ class HierVLAPolicy(PreTrainedPolicy):
             episode.queue.extend(chunk[:, : self.config.n_action_steps].transpose(0, 1))  # n x (B, A)
         action = episode.queue.popleft()
         episode.step += 1
+        if action.is_cuda:  # kernels run asynchronously: the step ends when its action exists
+            torch.cuda.synchronize(action.device)
         episode.latencies.append(time.perf_counter() - start)
         return action
 
+
+
+def _record_event(device: torch.device):
+    """A CUDA event recorded on the calling thread's current stream (None on a CPU)."""
+    if device.type != "cuda":
+        return None
+    event = torch.cuda.Event()
+    event.record(torch.cuda.current_stream(device))
+    return event
 
 
 def _flush_episodes(telemetry: EpisodeTelemetry, episodes: dict) -> None:

@@ -7,6 +7,7 @@ import math
 import os
 
 import pytest
+import torch
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
@@ -111,6 +112,22 @@ def test_ratios_report_and_plot(tmp_path):
     assert "step_latency_vs_floor" in md and "| SmolVLA | n_action_steps=1 |" in md and "![" in md
     report.plot_latency_vs_horizon(res, str(tmp_path / "p.png"))
     assert (tmp_path / "p.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_device_choice_is_checked_before_anything_is_built():
+    from lerobot_hiervla.bench import timing
+
+    try:
+        if torch.cuda.is_available():
+            assert timing.use_device("cuda").type == "cuda"
+        else:
+            with pytest.raises(SystemExit, match="torch sees no CUDA GPU"):
+                timing.use_device("cuda")
+        with pytest.raises(SystemExit, match="choose cpu or cuda"):
+            timing.use_device("mps")
+        assert timing.use_device("cpu").type == "cpu" and timing.bench_device().type == "cpu"
+    finally:
+        timing.use_device("cpu")
 
 
 @pytest.mark.slow

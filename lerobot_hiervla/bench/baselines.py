@@ -28,7 +28,7 @@ from pathlib import Path
 
 import torch
 
-from lerobot_hiervla.bench.timing import PeakRSS, param_count, summarize, time_calls
+from lerobot_hiervla.bench.timing import PeakRSS, bench_device, param_count, summarize, time_calls
 
 CAMERA_KEYS = ("observation.images.image", "observation.images.image2")
 STATE_KEY = "observation.state"
@@ -130,7 +130,7 @@ def build_smolvla(vlm_folder: str | Path, features, n_action_steps: int = 1, chu
 
     inputs, outputs = features
     cfg = SmolVLAConfig(vlm_model_name=str(vlm_folder), load_vlm_weights=False, num_vlm_layers=num_vlm_layers,
-                        n_action_steps=n_action_steps, chunk_size=chunk_size, device="cpu",
+                        n_action_steps=n_action_steps, chunk_size=chunk_size, device=str(bench_device()),
                         resize_imgs_with_padding=(image_size, image_size),
                         input_features=dict(inputs), output_features=dict(outputs))
     with contextlib.redirect_stdout(None):  # SmolVLA prints "Reducing the number of VLM layers..."
@@ -154,7 +154,8 @@ def build_diffusion(features, n_action_steps: int = 1, scheduler: str = "DDPM",
                  spatial_softmax_num_keypoints=4) if tiny else {}
     cfg = DiffusionConfig(pretrained_backbone_weights=None, noise_scheduler_type=scheduler,
                           num_inference_steps=num_inference_steps, n_action_steps=n_action_steps,
-                          device="cpu", input_features=dict(inputs), output_features=dict(outputs), **extra)
+                          device=str(bench_device()), input_features=dict(inputs), output_features=dict(outputs),
+                          **extra)
     policy = DiffusionPolicy(cfg)
     pre, post = make_diffusion_pre_post_processors(cfg, dataset_stats=dummy_stats(inputs, outputs))
     return policy, pre, post
@@ -162,9 +163,9 @@ def build_diffusion(features, n_action_steps: int = 1, scheduler: str = "DDPM",
 
 # ------------------------------------------------------------------------------------------- timed loops
 def autocast_ctx(dtype: str):
-    """`torch.autocast` on CPU for bf16 (weights stay fp32, matmuls run in bf16); a no-op for fp32."""
+    """`torch.autocast` on the bench device for bf16 (weights stay fp32, matmuls run in bf16); a no-op for fp32."""
     if dtype == "bf16":
-        return torch.autocast(device_type="cpu", dtype=torch.bfloat16)
+        return torch.autocast(device_type=bench_device().type, dtype=torch.bfloat16)
     return contextlib.nullcontext()
 
 

@@ -125,11 +125,12 @@ def compute_ratios(res: dict) -> dict:
 
 def run(args) -> dict:
     from lerobot_hiervla.bench import baselines as B
-    from lerobot_hiervla.bench.timing import cpu_busy_cores, machine_info, max_rss_mb, set_threads
+    from lerobot_hiervla.bench.timing import cpu_busy_cores, machine_info, max_rss_mb, set_threads, use_device
 
     def log(msg: str):
         print(msg, flush=True)
 
+    device = use_device(args.device)
     threads = set_threads(args.threads)
     skip = {s.strip() for s in (args.skip or "").split(",") if s.strip()}
     unknown = skip - set(ALL_POLICIES)
@@ -143,7 +144,8 @@ def run(args) -> dict:
     res: dict = {
         # Sampled before any model is built: others' work alone.
         "machine": {**machine_info(), "cpu_busy_cores_start": cpu_busy_cores()},
-        "settings": {"quick": args.quick, "tiny": args.tiny, "dtype": args.dtype, **threads, "batch_size": 1,
+        "settings": {"quick": args.quick, "tiny": args.tiny, "dtype": args.dtype, "device": device.type, **threads,
+                     "batch_size": 1,
                      "cameras": f"2 x {image_size}x{image_size}", "state_dim": 8, "action_dim": 7,
                      "vlm": "tiny SmolVLM (smoke test)" if args.tiny else
                             "SmolVLM2-500M architecture, random init, first 16 LM layers",
@@ -190,7 +192,9 @@ def run(args) -> dict:
         res["policies"]["diffusion_ddpm100"] = B.bench_diffusion(features, plan["diffusion_ddpm100"], "DDPM",
                                                                  None, dtype=args.dtype, tiny=args.tiny, log=log)
     res["skipped"]["pi05"] = "skipped by --skip" if "pi05" in skip else B.PI05_SKIP_REASON
-    res["skipped"]["gpu"] = "no GPU in this environment: CUDA paths (torch.compile / CUDA graphs) not measured"
+    if device.type == "cpu":
+        res["skipped"]["gpu"] = ("--device cpu: the CUDA paths (CUDA-synchronised timing, torch.compile with CUDA "
+                                 "graphs for the low level) were not measured")
     res["total_wall_s"] = round(time.perf_counter() - t_all, 1)
     res["machine"]["load_avg_1m_end"] = round(os.getloadavg()[0], 2)
     warn = busy_warning(start_busy(res["machine"]), res["machine"]["load_avg_1m_end"], args.threads)
@@ -238,8 +242,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--plot", metavar="PATH", help="PNG of per-step latency vs skill_horizon")
     p.add_argument("--doc", metavar="PATH", help="write the markdown report (e.g. docs/benchmarks.md)")
     p.add_argument("--dtype", choices=("fp32", "bf16"), default="fp32",
-                   help="bf16: HierVLA's inference_dtype=bfloat16, CPU autocast for the baselines")
+                   help="bf16: HierVLA's inference_dtype=bfloat16, autocast for the baselines")
     p.add_argument("--threads", type=int, default=2, help="torch intra-op threads (default 2)")
+    p.add_argument("--device", choices=("cpu", "cuda"), default="cpu",
+                   help="cuda: models on the GPU, every timed call CUDA-synchronised, plus the low level under "
+                        "torch.compile with CUDA graphs")
     p.add_argument("--skip", default="", help=f"comma list among {','.join(ALL_POLICIES)}")
     p.add_argument("--tiny", action="store_true", help="toy-size models (harness smoke test; numbers meaningless)")
     p.add_argument("--workdir", help="where the VLM config folder and stage-1 checkpoint go (default: a temp dir)")

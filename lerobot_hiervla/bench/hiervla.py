@@ -34,7 +34,7 @@ from lerobot_hiervla.bench.baselines import (
     make_observations,
     train_loop,
 )
-from lerobot_hiervla.bench.timing import PeakRSS, param_count, summarize, time_calls
+from lerobot_hiervla.bench.timing import PeakRSS, bench_device, param_count, summarize, time_calls
 
 
 def hiervla_config(vlm_folder, features, skill_horizon: int = 10, n_action_steps: int = 1, stage: str = "skill",
@@ -48,7 +48,7 @@ def hiervla_config(vlm_folder, features, skill_horizon: int = 10, n_action_steps
                  waypoint_hidden_dim=32, skill_cache_batch_size=4) if tiny else dict(num_vlm_layers=16)
     extra.update(overrides)
     return HierVLAConfig(vlm_model_name=str(vlm_folder), load_vlm_weights=False, skill_horizon=skill_horizon,
-                         n_action_steps=n_action_steps, chunk_size=10, stage=stage, device="cpu",
+                         n_action_steps=n_action_steps, chunk_size=10, stage=stage, device=str(bench_device()),
                          input_features=dict(inputs), output_features=dict(outputs), **extra)
 
 
@@ -86,11 +86,13 @@ def _module_calls(policy, batch, k: int) -> dict[str, Callable[[], object]]:
     episode, cfg, low = policy.episode, policy.config, policy.low_level
     history = torch.stack(list(episode.history), dim=1)  # (B, h, F)
     state = history[:, -1]
-    k_t = torch.full((state.shape[0],), k, dtype=torch.long)
+    dev = state.device
+    k_t = torch.full((state.shape[0],), k, dtype=torch.long, device=dev)
     waypoints = policy.waypoint_decoder(episode.z, history, k_t, cfg.waypoint_query_times)
     cond = low.condition(batch[cfg.wrist_camera_key], state, k_t, waypoints)
-    x = torch.randn(state.shape[0], cfg.chunk_size, cfg.action_dim)
-    times = [torch.full((state.shape[0],), 1.0 - i / cfg.num_denoise_steps) for i in range(cfg.num_denoise_steps)]
+    x = torch.randn(state.shape[0], cfg.chunk_size, cfg.action_dim, device=dev)
+    times = [torch.full((state.shape[0],), 1.0 - i / cfg.num_denoise_steps, device=dev)
+             for i in range(cfg.num_denoise_steps)]
     net = low.denoiser
 
     def denoise():
@@ -263,6 +265,9 @@ def bench_hiervla(vlm_folder, features, plan: dict, dtype: str = "fp32", tiny: b
     # The control loop that does not wait for the VLM, and the low level that caches its conditioning.
     settings += [(10, 1, inf_dtype, {"skill_prefetch_steps": k}), (10, 1, inf_dtype, {"low_level_attention": "prefix"}),
                  (10, 1, inf_dtype, {"skill_prefetch_steps": k, "low_level_attention": "prefix"})]
+    if bench_device().type == "cuda":  # the low level under torch.compile with CUDA graphs (a GPU-only fast path)
+        settings += [(10, 1, inf_dtype, {"skill_prefetch_steps": k, "low_level_attention": "prefix",
+                                         "compile_low_level": True, "compile_mode": "reduce-overhead"})]
     res["floor_parts_by_attention"] = {}
     headline: dict[str, tuple] = {}  # key -> (policy, pre, post): kept for the interleaved rounds below
     for h, n_act, idt, extra in settings:
@@ -271,15 +276,28 @@ def bench_hiervla(vlm_folder, features, plan: dict, dtype: str = "fp32", tiny: b
         res.setdefault("build", {"build_s": round(build_s, 2), **param_count(policy)})
         key = (f"H={h},n_action_steps={n_act}" + (",bf16" if idt != inf_dtype else "")
                + (f",prefetch={extra['skill_prefetch_steps']}" if "skill_prefetch_steps" in extra else "")
-               + (",prefix" if extra.get("low_level_attention") == "prefix" else ""))
-        is_headline = h == 10 and n_act == 1 and idt == inf_dtype
+               + (",prefix" if extra.get("low_level_attention") == "prefix" else "")
+               + (",compiled" if extra.get("compile_low_level") else ""))
+        compiled = bool(extra.get("compile_low_level"))
+        is_headline = h == 10 and n_act == 1 and idt == inf_dtype and not compiled
         if is_headline:
             headline[key] = (policy, pre, post)
         else:  # the horizon sweep and the other settings: a few horizons each, one after another
-            r = _episode(policy, pre, post, obs, h, n_act, dict(plan, horizons_timed=2 if h == 1
-                                                                  else plan["horizons_timed"]))
+            p = dict(plan, horizons_timed=2 if h == 1 else plan["horizons_timed"])
+            try:
+                r = _episode(policy, pre, post, obs, h, n_act, p)
+            except Exception as e:  # torch.compile / CUDA graphs can fail on a GPU stack: say so, keep the rest
+                if not compiled:
+                    raise
+                res.setdefault("errors", {})[key] = f"{type(e).__name__}: {e}"
+                log(f"  hiervla {key}: FAILED ({type(e).__name__}: {e})")
+                del policy, pre, post
+                gc.collect()
+                continue
             r["settings"] = {"skill_prefetch_steps": cfg.skill_prefetch_steps,
                              "low_level_attention": cfg.low_level_attention}
+            if compiled:
+                r["settings"]["compile_low_level"] = cfg.compile_mode
             res["inference"][key] = r
             _log_steps(log, f"hiervla {key}", r)
         if is_headline and "skill_prefetch_steps" not in extra:
@@ -421,5 +439,10 @@ def fast_path_summary(res: dict) -> dict:
                                      f"{tr.get('cache_hit_s', float('nan'))*1e3:.0f} ms")
     out["inference_mode"] = "select_action is decorated with torch.inference_mode (and the harness runs under it); " \
                             "no no_grad A/B was timed"
-    out["compile_low_level"] = "not measured: no GPU in this environment"
+    comp = next((v for k, v in inf.items() if k.endswith(",compiled")), None)
+    out["compile_low_level"] = (f"low level under torch.compile ({comp['settings'].get('compile_low_level')}), "
+                                f"prefetch + prefix: median {comp['median_s']*1e3:.2f} ms, mean "
+                                f"{comp['mean_s']*1e3:.2f} ms/step ({1 / comp['mean_s']:.0f} steps/s)" if comp else
+                                "not measured: it runs with --device cuda only"
+                                + (f" (failed: {next(iter(res['errors'].values()))})" if res.get("errors") else ""))
     return out

@@ -19,7 +19,8 @@ PREDICTIONS = {
                      "of a 26 ms low-level step, so caching it is worth < 1 %",
     "inference_mode": "inference_mode vs no_grad: < 5 % on the low-level step (few, large kernels)",
     "bf16": "bf16 (AMX) on the VLM: ~2x (SmolVLA went 2.84 -> 1.36 s); mean step at H=10 ~257 -> ~145 ms",
-    "compile_low_level": "torch.compile / CUDA graphs for the low level: GPU only; not measured (no GPU here)",
+    "compile_low_level": "torch.compile / CUDA graphs for the low level: GPU only (`--device cuda`); goal: >= 200 "
+                         "closed-loop steps/s at H=10, batch 1, on an H100",
     "floor_overhead": "closed-loop mean within ~5 % of the floor (preprocessor, queues, resize: ~1-2 ms/step)",
 }
 

@@ -22,6 +22,31 @@ from dataclasses import asdict, dataclass
 import torch
 
 _INTEROP_SET = False
+_DEVICE = torch.device("cpu")
+
+
+def use_device(name: str) -> torch.device:
+    """Where the benchmark builds its models and times its calls ("cpu" or "cuda"). On a GPU every timed call
+    is bracketed by `torch.cuda.synchronize()`, since kernels run asynchronously to the Python that queues
+    them."""
+    global _DEVICE
+    if name not in ("cpu", "cuda"):
+        raise SystemExit(f"--device {name!r}: choose cpu or cuda")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise SystemExit("--device cuda: torch sees no CUDA GPU (torch.cuda.is_available() is False); run on a "
+                         "machine with one, with a CUDA build of torch, or use --device cpu")
+    _DEVICE = torch.device(name)
+    return _DEVICE
+
+
+def bench_device() -> torch.device:
+    return _DEVICE
+
+
+def synchronize() -> None:
+    """Wait for the GPU's queued work (a no-op on a CPU), so a timer stopped next measures it."""
+    if _DEVICE.type == "cuda":
+        torch.cuda.synchronize(_DEVICE)
 
 
 def set_threads(n: int) -> dict:
@@ -87,8 +112,10 @@ def time_calls(fn: Callable[[int], object], n_iters: int, n_warmup: int = 1) -> 
         fn(i)
     out = []
     for i in range(n_iters):
+        synchronize()
         t0 = time.perf_counter()
         fn(i)
+        synchronize()
         out.append(time.perf_counter() - t0)
     return out
 
@@ -128,6 +155,8 @@ class PeakRSS:
 
     def __enter__(self) -> PeakRSS:
         gc.collect()
+        if _DEVICE.type == "cuda":
+            torch.cuda.reset_peak_memory_stats(_DEVICE)
         self.start_mb = self.peak_mb = rss_mb()
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._thread.start()
@@ -145,8 +174,11 @@ class PeakRSS:
         return self.peak_mb - self.start_mb
 
     def to_dict(self) -> dict:
-        return {"rss_start_mb": round(self.start_mb, 1), "rss_peak_mb": round(self.peak_mb, 1),
-                "rss_delta_mb": round(self.delta_mb, 1)}
+        out = {"rss_start_mb": round(self.start_mb, 1), "rss_peak_mb": round(self.peak_mb, 1),
+               "rss_delta_mb": round(self.delta_mb, 1)}
+        if _DEVICE.type == "cuda":
+            out["cuda_peak_allocated_mb"] = round(torch.cuda.max_memory_allocated(_DEVICE) / 2**20, 1)
+        return out
 
 
 def cpu_busy_cores(interval_s: float = 2.0) -> float | None:
