@@ -191,7 +191,8 @@ class Trainer:
             last = last_checkpoint(out)
             step_now = max(checkpoints(out), default=0)
             self._refund_cut_tail(name, state, ckpt_times, step_now, budget_s, save_state)
-            remaining = budget_s + state.get("refund_s", 0.0) - self.ledger.wall_s(name)
+            budget_now = budget_s + state.get("refund_s", 0.0)  # the budget plus any time given back
+            remaining = budget_now - self.ledger.wall_s(name)
             target = state.get("target_steps")
             if target is None and last is not None and fixed is None:  # calibrated: plan the rest
                 per_step = step_seconds(log, 0 if self.s.quick else CALIB_WARMUP) or 1.0
@@ -229,7 +230,7 @@ class Trainer:
                 continue
             self.say(f"[train] {name}: resume at step {step_now}/{target} ({remaining:.0f}s of budget left)")
             check = None if fixed or replans(state) >= MAX_REPLANS else self._replan_check(
-                name, out, state, save_state, budget_s + state.get("refund_s", 0.0), step_now, time.time())
+                name, out, state, save_state, budget_now, step_now, time.time())
             segment([bin_path("lerobot-train"), "--resume=true", f"--config_path={last / 'train_config.json'}",
                      f"--steps={target}", f"--save_freq={state['save_freq']}", f"--log_freq={LOG_FREQ}"],
                     "train", deadline, check)
@@ -319,7 +320,8 @@ class Trainer:
         s1 = self.run(f"{policy}/stage1", [*flags, *hiervla_stage_flags("skill", None, self.L)],
                       budget * HIERVLA_STAGE1_SHARE)
         skill = last_checkpoint(self.L.run(f"{policy}/stage1") / "train")
-        s2_budget = budget - self.ledger.wall_s(f"{policy}/stage1")
+        # stage 1's given-back time is not stage 2's to pay: only its training time counts against the budget
+        s2_budget = budget - (self.ledger.wall_s(f"{policy}/stage1") - s1.get("refund_s", 0.0))
         s2 = self.run(f"{policy}/stage2", [*flags, *hiervla_stage_flags("control", skill, self.L)], s2_budget)
         return {"runs": {"stage1": s1, "stage2": s2}}
 
