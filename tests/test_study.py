@@ -283,3 +283,22 @@ def test_a_checkpoint_cut_short_by_a_kill_is_not_resumed_from(tmp_path):
     prune_optimizer_states(out)
     assert not (out / "checkpoints" / "000001" / "training_state" / "optimizer_state.safetensors").exists()
     assert (out / "checkpoints" / "000002" / "training_state" / "optimizer_state.safetensors").exists()
+
+
+def test_a_short_segment_checkpoints_early_and_its_extra_checkpoints_go(tmp_path):
+    from lerobot_hiervla.study.train import checkpoints, prune_extra_checkpoints, segment_save_freq
+
+    assert segment_save_freq(40, 1000, 200) == 200  # the next regular checkpoint (200) is early enough
+    # A top-up from 189 to 243 with the run's save_freq 63 would have no checkpoint before its last step,
+    # so a deadline could cut all of it: it saves at thirds of itself instead.
+    assert segment_save_freq(189, 243, 63) == 18
+    assert segment_save_freq(640, 642, 151) == 151  # 2 steps: nothing to split
+    out = tmp_path / "train"
+    for step in (189, 198, 216):
+        _checkpoint(out, step)
+    state = {"extra_checkpoints": [198, 216, 234]}
+    prune_extra_checkpoints(out, state)  # 216 is the newest (the resume point): kept, like 234 to come
+    assert sorted(checkpoints(out)) == [189, 216] and state["extra_checkpoints"] == [216, 234]
+    _checkpoint(out, 243)
+    prune_extra_checkpoints(out, state)
+    assert sorted(checkpoints(out)) == [189, 243] and state["extra_checkpoints"] == []  # 234 never came

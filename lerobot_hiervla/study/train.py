@@ -5,7 +5,9 @@ every step, one checkpoint). Its per-step time and start-up cost give the step c
 the budget; training then resumes from that checkpoint with `--steps=<target>` (LR schedules are built for
 the target; only the calibration steps ran under a schedule scaled to themselves) and `--save_freq` giving
 `n_checkpoints` checkpoints. At each checkpoint the pace since the previous one is measured; a plan that
-would end more than 3 % away from the budget is corrected there (up to `MAX_REPLANS` restarts). A deadline
+would end more than 3 % away from the budget is corrected there (up to `MAX_REPLANS` restarts); a short
+segment whose next regular checkpoint is beyond its first third saves at thirds of itself, so it too is
+measured and corrected (those extra checkpoints are deleted once a newer one exists). A deadline
 stops the trainer when the budget is spent, keeping the last checkpoint; the training it cut after that
 checkpoint is in no model, so that time is given back once (`refund_s` in the state) and the run resumes
 from the checkpoint with the steps that fit. A rerun resumes with
@@ -69,6 +71,29 @@ def prune_optimizer_states(out: Path) -> None:
     for step, model in done.items():
         if step < max(done):
             (model.parent / "training_state" / "optimizer_state.safetensors").unlink(missing_ok=True)
+
+
+def segment_save_freq(step_now: int, target: int, save_freq: int) -> int:
+    """`--save_freq` for a segment resuming at `step_now` towards `target`: the run's own, unless its next
+    checkpoint would come after the segment's first third (a short top-up after a cut or a correction); then
+    a third of the segment. A checkpoint early in every segment is where its pace is measured and its plan
+    corrected, and a deadline can then cut no more than a third of it."""
+    span = target - step_now
+    next_checkpoint = (step_now // save_freq + 1) * save_freq
+    if span <= 3 or next_checkpoint - step_now <= span / 3:
+        return save_freq
+    return math.ceil(span / 3)
+
+
+def prune_extra_checkpoints(out: Path, state: dict) -> None:
+    """Delete the checkpoints a short segment saved only to be measured at (`state["extra_checkpoints"]`)
+    once a newer checkpoint is complete: the learning curve evaluates the run's regular checkpoints."""
+    done = checkpoints(out)
+    newest = max(done, default=0)
+    for step in [s for s in state.get("extra_checkpoints", []) if s < newest]:
+        if step in done:
+            shutil.rmtree(done[step].parent)
+        state["extra_checkpoints"].remove(step)
 
 
 def last_checkpoint(out: Path) -> Path | None:
@@ -231,10 +256,18 @@ class Trainer:
             self.say(f"[train] {name}: resume at step {step_now}/{target} ({remaining:.0f}s of budget left)")
             check = None if fixed or replans(state) >= MAX_REPLANS else self._replan_check(
                 name, out, state, save_state, budget_now, step_now, time.time())
+            save_freq = segment_save_freq(step_now, target, state["save_freq"])
+            extra = [s for s in range(step_now + 1, target) if s % save_freq == 0 and s % state["save_freq"]]
+            if extra:
+                state["extra_checkpoints"] = sorted(set(state.get("extra_checkpoints", []) + extra))
+                save_state()
             segment([bin_path("lerobot-train"), "--resume=true", f"--config_path={last / 'train_config.json'}",
-                     f"--steps={target}", f"--save_freq={state['save_freq']}", f"--log_freq={LOG_FREQ}"],
+                     f"--steps={target}", f"--save_freq={save_freq}", f"--log_freq={LOG_FREQ}"],
                     "train", deadline, check)
+            prune_extra_checkpoints(out, state)
+            save_state()
 
+        prune_extra_checkpoints(out, state)
         prune_optimizer_states(out)
         ckpts = checkpoints(out)
         state.update(done=True, finished_by=reason, steps_reached=max(ckpts, default=0),
