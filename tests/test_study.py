@@ -290,8 +290,9 @@ def test_a_short_segment_checkpoints_early_and_its_extra_checkpoints_go(tmp_path
 
     assert segment_save_freq(40, 1000, 200) == 200  # the next regular checkpoint (200) is early enough
     # A top-up from 189 to 243 with the run's save_freq 63 would have no checkpoint before its last step,
-    # so a deadline could cut all of it: it saves at thirds of itself instead.
-    assert segment_save_freq(189, 243, 63) == 18
+    # so a deadline could cut all of it. It saves every 17 steps instead: at 204 (15 steps in, past the
+    # start-up's slow steps), 221, 238 and 243.
+    assert segment_save_freq(189, 243, 63) == 17
     assert segment_save_freq(640, 642, 151) == 151  # 2 steps: nothing to split
     out = tmp_path / "train"
     for step in (189, 198, 216):

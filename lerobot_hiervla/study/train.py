@@ -6,8 +6,8 @@ the budget; training then resumes from that checkpoint with `--steps=<target>` (
 the target; only the calibration steps ran under a schedule scaled to themselves) and `--save_freq` giving
 `n_checkpoints` checkpoints. At each checkpoint the pace since the previous one is measured; a plan that
 would end more than 3 % away from the budget is corrected there (up to `MAX_REPLANS` restarts); a short
-segment whose next regular checkpoint is beyond its first third saves at thirds of itself, so it too is
-measured and corrected (those extra checkpoints are deleted once a newer one exists). A deadline
+segment whose next regular checkpoint is beyond its first half saves every quarter to half of itself, so it
+too is measured and corrected (those extra checkpoints are deleted once a newer one exists). A deadline
 stops the trainer when the budget is spent, keeping the last checkpoint; the training it cut after that
 checkpoint is in no model, so that time is given back once (`refund_s` in the state) and the run resumes
 from the checkpoint with the steps that fit. A rerun resumes with
@@ -75,13 +75,17 @@ def prune_optimizer_states(out: Path) -> None:
 
 def segment_save_freq(step_now: int, target: int, save_freq: int) -> int:
     """`--save_freq` for a segment resuming at `step_now` towards `target`: the run's own, unless its next
-    checkpoint would come after the segment's first third (a short top-up after a cut or a correction); then
-    a third of the segment. A checkpoint early in every segment is where its pace is measured and its plan
-    corrected, and a deadline can then cut no more than a third of it."""
+    checkpoint would come after the segment's first half (a short top-up after a cut or a correction); then
+    one that saves first between a quarter and a half of the way and every such stretch after it. The first
+    checkpoint of a segment is where its pace is measured and its plan corrected (it must not come a step
+    or two in, where the pace is the start-up's), and a deadline can then cut no more than that stretch.
+    lerobot-train saves at multiples of `--save_freq`, so the first one depends on `step_now`."""
     span = target - step_now
-    next_checkpoint = (step_now // save_freq + 1) * save_freq
-    if span <= 3 or next_checkpoint - step_now <= span / 3:
+    if span <= 3 or save_freq - step_now % save_freq <= span / 2:
         return save_freq
+    for freq in range(math.ceil(span / 4), math.ceil(span / 2) + 1):
+        if freq - step_now % freq >= span / 4:
+            return freq
     return math.ceil(span / 3)
 
 
