@@ -200,6 +200,18 @@ def test_a_misjudged_plan_is_corrected_at_a_checkpoint(tmp_path, monkeypatch):
     _checkpoint(out, 700)
     assert check() is False and state["target_steps"] == 754
 
+    # A correction worth less training than the restart it costs (its start-up, 56 s) is not made: 226 -> 233
+    # steps is 3.1 % but only 51 s at 7.35 s/step.
+    ledger2 = Ledger(tmp_path / "ledger2.jsonl")
+    ledger2.add(run="r", kind="train", wall_s=3000.0)
+    trainer2 = Trainer(Settings(), Layout(tmp_path / "wd2"), ledger2, say=lambda msg: None)
+    out2, state = tmp_path / "train2", {"target_steps": 226, "save_freq": 63, "startup_s": 56.0}
+    _checkpoint(out2, 204)
+    check = trainer2._replan_check("r", out2, state, lambda: None, 3335.0, 204, clock[0])
+    clock[0] += 56.0 + 6 * 7.35
+    _checkpoint(out2, 210)
+    assert check() is False and state["target_steps"] == 226 and state["measured_step_s"] == pytest.approx(7.35)
+
 
 def test_training_a_cut_lost_after_its_last_checkpoint_is_given_back(tmp_path):
     from lerobot_hiervla.study.ledger import Ledger
@@ -303,3 +315,25 @@ def test_a_short_segment_checkpoints_early_and_its_extra_checkpoints_go(tmp_path
     _checkpoint(out, 243)
     prune_extra_checkpoints(out, state)
     assert sorted(checkpoints(out)) == [189, 243] and state["extra_checkpoints"] == []  # 234 never came
+
+
+def test_policy_flags_reach_their_policy_and_cannot_change_once_trained(tmp_path):
+    from lerobot_hiervla.study.cli import SettingsConflict, check_and_store_settings, settings_from_args
+    from lerobot_hiervla.study.protocol import Layout, train_flags
+
+    s, _ = settings_from_args(["--policy-flag", "smolvla=--policy.optimizer_lr=1e-3",
+                               "--policy-flag", "hiervla=--policy.control_stage_lr=1e-3"])
+    layout = Layout(tmp_path / "wd")
+    assert train_flags("smolvla", s, layout)[-1] == "--policy.optimizer_lr=1e-3"  # last: it wins
+    assert "--policy.optimizer_lr=1e-3" not in train_flags("act", s, layout)
+    assert train_flags("hiervla_snn0", s, layout)[-1] == "--policy.control_stage_lr=1e-3"  # ablations share it
+    with pytest.raises(SystemExit):  # a flag without its policy is refused early
+        settings_from_args(["--policy-flag", "--policy.optimizer_lr=1e-3"])
+    check_and_store_settings(s, layout)
+    (layout.run("smolvla")).mkdir(parents=True)
+    changed, _ = settings_from_args(["--policy-flag", "hiervla=--policy.control_stage_lr=1e-3"])
+    with pytest.raises(SettingsConflict, match="smolvla"):  # resuming SmolVLA without its flag
+        check_and_store_settings(changed, layout)
+    same_plus_act, _ = settings_from_args(["--policy-flag", "smolvla=--policy.optimizer_lr=1e-3",
+                                           "--policy-flag", "act=--policy.optimizer_lr=1e-4"])
+    check_and_store_settings(same_plus_act, layout)  # ACT and HierVLA are not trained yet: their flags may change

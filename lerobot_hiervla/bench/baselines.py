@@ -194,6 +194,14 @@ def control_step(policy, pre: Callable | None, post: Callable | None, obs: dict,
         return post(action) if post is not None else action
 
 
+def _loop_stats(times: list[float], n_warmup: int, period: int, calls_timed: int, episode_len: int) -> dict:
+    """The per-loop statistics `closed_loop` and `interleaved_closed_loops` report (seconds per step)."""
+    s = summarize(times)
+    return {"median_s": s.median, "p90_s": s.p90, "p99_s": s.p99, "mean_s": s.mean, "min_s": s.min, "max_s": s.max,
+            "n_steps": len(times), "n_warmup": n_warmup, "period": period, "backbone_calls_timed": calls_timed,
+            "backbone_calls_per_episode": math.ceil(episode_len / period), "episode_len": episode_len}
+
+
 def closed_loop(policy, pre: Callable | None, post: Callable | None, observations: list[dict], n_steps: int,
                 n_warmup: int, dtype: str = "fp32", counter: Callable[[], int] | None = None,
                 period: int = 1, episode_len: int = 300) -> dict:
@@ -221,11 +229,7 @@ def closed_loop(policy, pre: Callable | None, post: Callable | None, observation
         mid = counter() if counter else 0
         times = time_calls(step, n_steps, n_warmup=0)
     end = counter() if counter else 0
-    s = summarize(times)
-    out = {"median_s": s.median, "p90_s": s.p90, "p99_s": s.p99, "mean_s": s.mean, "min_s": s.min, "max_s": s.max,
-           "n_steps": n_steps, "n_warmup": n_warmup, "period": period,
-           "backbone_calls_warmup": mid - start, "backbone_calls_timed": end - mid,
-           "backbone_calls_per_episode": math.ceil(episode_len / period), "episode_len": episode_len}
+    out = {**_loop_stats(times, n_warmup, period, end - mid, episode_len), "backbone_calls_warmup": mid - start}
     out.update(mem.to_dict())
     return out
 
@@ -270,13 +274,10 @@ def interleaved_closed_loops(runners: dict[str, dict], observations: list[dict],
     out = {"runners": {}, "probes": {n: summarize(xs).to_dict() for n, xs in probe_times.items() if xs},
            "rounds": n_rounds}
     for name in names:
-        r, s = runners[name], summarize(times[name])
+        r = runners[name]
         end = r["counter"]() if r.get("counter") else 0
         out["runners"][name] = {
-            "median_s": s.median, "p90_s": s.p90, "p99_s": s.p99, "mean_s": s.mean, "min_s": s.min, "max_s": s.max,
-            "n_steps": len(times[name]), "n_warmup": r["warmup_steps"], "period": r["period"],
-            "backbone_calls_timed": end - calls[name],
-            "backbone_calls_per_episode": math.ceil(episode_len / r["period"]), "episode_len": episode_len,
+            **_loop_stats(times[name], r["warmup_steps"], r["period"], end - calls[name], episode_len),
             "timing": f"interleaved with {len(names) - 1} other loops, {r['steps_per_round']} steps per round"}
     return out
 

@@ -22,7 +22,8 @@ import time
 from pathlib import Path
 
 from lerobot_hiervla.study.protocol import (
-    FROZEN_FOR_DATA, FROZEN_FOR_EVAL, FROZEN_FOR_MODELS, KNOWN_POLICIES, STEPS, Layout, Settings, quick_settings,
+    FROZEN_FOR_DATA, FROZEN_FOR_EVAL, FROZEN_FOR_MODELS, KNOWN_POLICIES, STEPS, Layout, Settings, parse_policy_flags,
+    quick_settings,
 )
 
 
@@ -43,6 +44,16 @@ def check_and_store_settings(s: Settings, layout: Layout) -> None:
                     raise SettingsConflict(
                         f"--{k.replace('_', '-')}={getattr(s, k)} conflicts with {old[k]} used for the {what} in "
                         f"{layout.root}; use another --workdir or the same setting")
+        if layout.runs.exists():
+            for p in sorted(set(old.get("policy_flags", {})) | set(s.policy_flags)):
+                before, now = old.get("policy_flags", {}).get(p, []), s.policy_flags.get(p, [])
+                trained = [q for q in KNOWN_POLICIES if (q == p or (p == "hiervla" and q.startswith("hiervla_")))
+                           and layout.run(q).exists()]
+                if trained and before != now:
+                    raise SettingsConflict(
+                        f"--policy-flag for {p}: {now or 'none'} conflicts with {before or 'none'} used to train "
+                        f"{', '.join(trained)} in {layout.root}; give the same --policy-flag options on every rerun "
+                        f"(or use another --workdir)")
     layout.root.mkdir(parents=True, exist_ok=True)
     tmp = layout.settings.with_suffix(".tmp")
     tmp.write_text(json.dumps(s.to_json(), indent=1))
@@ -119,6 +130,10 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--eval-workers", type=int, default=d.eval_workers, metavar="N",
                    help="lerobot-eval processes at once, each on its own (policy, task) with cores/N torch threads "
                         "(default 1)")
+    p.add_argument("--policy-flag", dest="policy_flag", action="append", default=[], metavar="POLICY=FLAG",
+                   help="an extra lerobot-train flag for one policy, e.g. smolvla=--policy.optimizer_lr=1e-3 "
+                        "(repeatable; HierVLA's apply to its ablations; use --policy.skill_stage_lr / "
+                        "--policy.control_stage_lr for one HierVLA stage). Give the same ones on every rerun.")
     p.add_argument("--quick", action="store_true",
                    help="1 task, 3 demos, 3 min training per policy, 2 eval episodes of <= 100 steps, no sweep or curve")
     # Advanced (tests, smoke runs).
@@ -135,8 +150,12 @@ def parser() -> argparse.ArgumentParser:
 def settings_from_args(argv: list[str] | None = None) -> tuple[Settings, argparse.Namespace]:
     p = parser()
     args = p.parse_args(argv)
-    fields = set(Settings.__dataclass_fields__) - {"quick"}
-    s = Settings(**{k: getattr(args, k) for k in fields})
+    fields = set(Settings.__dataclass_fields__) - {"quick", "policy_flags"}
+    try:
+        flags = parse_policy_flags(args.policy_flag)
+    except ValueError as e:
+        p.error(str(e))
+    s = Settings(**{k: getattr(args, k) for k in fields}, policy_flags=flags)
     tokens = argv if argv is not None else sys.argv[1:]
     given = {a.dest for a in p._actions
              if any(t == o or t.startswith(o + "=") for o in a.option_strings for t in tokens)}

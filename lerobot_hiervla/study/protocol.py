@@ -57,6 +57,10 @@ class Settings:
     prefetch_eval: int = 0  # K > 0: also evaluate the final HierVLA with --policy.skill_prefetch_steps=K
     eval_workers: int = 1  # lerobot-eval processes at once (one (policy, task) each; results do not depend on it)
     seed: int = 0
+    # Extra lerobot-train flags per policy, e.g. {"smolvla": ["--policy.optimizer_lr=1e-3"]}, appended after the
+    # study's own (so they win); flags given for "hiervla" apply to its ablations too. For settings chosen on the
+    # training data (a learning-rate probe); the report lists them.
+    policy_flags: dict[str, list[str]] = field(default_factory=dict)
     quick: bool = False
 
     def to_json(self) -> dict:
@@ -203,8 +207,30 @@ def base_policy(name: str) -> str:
     return "hiervla" if name.startswith("hiervla") else name
 
 
+def user_policy_flags(policy: str, settings: Settings) -> list[str]:
+    """The `--policy-flag` flags that apply to `policy` (an ablation gets HierVLA's, then its own)."""
+    names = ["hiervla", policy] if base_policy(policy) == "hiervla" and policy != "hiervla" else [policy]
+    return [f for n in names for f in settings.policy_flags.get(n, [])]
+
+
+def parse_policy_flags(items: list[str]) -> dict[str, list[str]]:
+    """`POLICY=FLAG` strings (FLAG a lerobot-train flag, e.g. `smolvla=--policy.optimizer_lr=1e-3`) -> a dict."""
+    out: dict[str, list[str]] = {}
+    for item in items:
+        policy, sep, flag = item.partition("=")
+        if not sep or policy not in KNOWN_POLICIES or not flag.startswith("--") or "=" not in flag:
+            raise ValueError(f"--policy-flag {item!r}: expected POLICY=--key=value with POLICY one of "
+                             f"{', '.join(KNOWN_POLICIES)}, e.g. smolvla=--policy.optimizer_lr=1e-3")
+        out.setdefault(policy, []).append(flag)
+    return out
+
+
 def train_flags(policy: str, settings: Settings, layout: Layout) -> list[str]:
-    """lerobot-train flags for `policy` (HierVLA: the flags shared by both stages)."""
+    """lerobot-train flags for `policy` (HierVLA: the flags shared by both stages), `--policy-flag`s last."""
+    return [*_study_flags(policy, settings, layout), *user_policy_flags(policy, settings)]
+
+
+def _study_flags(policy: str, settings: Settings, layout: Layout) -> list[str]:
     common = ["--policy.device=cpu", "--policy.push_to_hub=false"]
     n_layers, vlm_px = vlm_layers_and_size(settings.vlm_size)
     kind = base_policy(policy)

@@ -109,6 +109,9 @@ def collect(s: Settings, layout: Layout, ledger: Ledger) -> dict:
            "nas_sweep": {}, "ablations": [p for p in s.policies if p in ABLATIONS], "learning_curves": {},
            "changes_from_defaults": {k: [{"change": c, "reason": r} for c, r in v] for k, v in CHANGES.items()},
            "eval_overrides": EVAL_OVERRIDES, "not_run": []}
+    for p, flags in s.policy_flags.items():
+        res["changes_from_defaults"].setdefault(p, []).extend(
+            {"change": f, "reason": "given with --policy-flag for this study"} for f in flags)
     for p in s.policies:
         tr = training_summary(layout, ledger, p)
         ev = variant_results(layout, p, s.task_ids)
@@ -232,6 +235,9 @@ def markdown(res: dict, s: Settings, layout: Layout) -> str:
         if rec.get("cmd") and key not in seen and rec.get("kind") != "demos":
             seen.add(key)
             lines.append(rec["cmd"])
-    lines += [f"hiervla-study --workdir {layout.root}  # runs all of the above, skipping what is done",
+    rerun = ["hiervla-study", "--workdir", str(layout.root)]
+    for p, flags in s.policy_flags.items():
+        rerun += [a for f in flags for a in ("--policy-flag", f"{p}={f}")]
+    lines += [f"{shlex.join(rerun)}  # runs all of the above, skipping what is done",
               "```", "", "Numbers come from `results.json`, written by `hiervla-study --steps report`."]
     return "\n".join(lines) + "\n"

@@ -284,8 +284,8 @@ class Trainer:
     def _replan_check(self, name, out, state, save_state, budget_s, first_step, seg_start):
         """A `stop_when` for a resumed segment: at each of its checkpoints the pace since the previous one
         (the first: since the segment started, less its start-up) gives the steps that fit the budget. If the
-        plan is more than 3 % off, the segment stops at that checkpoint and resumes with the steps that fit
-        (at most `MAX_REPLANS` times per run): the calibration's short sample misjudges some runs by 10-40 %,
+        plan is more than 3 % off, by more steps than a restart's start-up would cost, the segment stops at
+        that checkpoint and resumes with the steps that fit (at most `MAX_REPLANS` times per run): the calibration's short sample misjudges some runs by 10-40 %,
         and a run cut by its deadline loses the steps after its last checkpoint and never finishes its LR
         schedule."""
         startup = state.get("startup_s", 0.0)
@@ -303,7 +303,8 @@ class Trainer:
             target = ckpt + max(0, int(left / pace * SAFETY))
             planned = state["target_steps"]
             state["measured_step_s"] = round(pace, 4)
-            stop = abs(target - planned) > 0.03 * planned
+            # A restart pays the start-up again: a correction worth less training than that is not made.
+            stop = abs(target - planned) > 0.03 * planned and abs(target - planned) * pace > startup
             if stop:
                 state.update(target_steps=target, planned_steps=planned, replans=replans(state) + 1,
                              save_freq=max(1, math.ceil(target / self.s.n_checkpoints)))
