@@ -176,41 +176,59 @@ def test_a_misjudged_plan_is_corrected_at_a_checkpoint(tmp_path, monkeypatch):
     trainer = Trainer(Settings(), Layout(tmp_path / "wd"), ledger, say=lambda msg: None)
     state, saved = {"target_steps": 1000, "save_freq": 200, "startup_s": 20.0}, []
     check = trainer._replan_check("r", out, state, lambda: saved.append(dict(state)), 1000.0, 40, clock[0])
-    clock[0] += 220.0  # 20 s of start-up, then 200 steps at 1 s each (the plan assumed less)
+    clock[0] += 270.0  # 20 s of start-up, then 200 steps at 1.25 s each (the plan assumed less)
     assert check() is False and not saved  # no checkpoint of this segment yet
     _checkpoint(out, 240)
     assert check() is True  # stop at this checkpoint and resume with the steps that fit
-    # 1000 s budget - 60 s calibration - 220 s so far - 20 s start-up of the next segment = 700 s at 1 s/step
-    assert state["target_steps"] == 240 + int(700 * 0.95) and state["planned_steps"] == 1000
-    assert state["measured_step_s"] == pytest.approx(1.0) and saved[-1]["replans"] == 1
-    assert state["save_freq"] == -(-state["target_steps"] // 5)
+    # 1000 s budget - 60 s calibration - 270 s so far - 20 s start-up of the next segment = 650 s at 1.25 s/step
+    assert state["target_steps"] == 240 + int(650 / 1.25 * 0.95) == 734 and state["planned_steps"] == 1000
+    assert state["measured_step_s"] == pytest.approx(1.25) and saved[-1]["replans"] == 1
+    assert state["save_freq"] == -(-734 // 5) == 147
 
-    # The resumed segment: on plan at its first checkpoint, then slower; the pace is the one since the last one.
-    ledger.add(run="r", kind="train", wall_s=220.0)
+    # The resumed segment: on plan at a checkpoint, then slower; the pace is the one since the last one.
+    ledger.add(run="r", kind="train", wall_s=270.0)
     check = trainer._replan_check("r", out, state, lambda: saved.append(dict(state)), 1000.0, 240, clock[0])
-    clock[0] += 220.0
-    _checkpoint(out, 440)
-    assert check() is False and state["target_steps"] == 905  # 440 + 480 s * 0.95 = 896: within 3 %
-    clock[0] += 300.0
-    _checkpoint(out, 640)  # 1.5 s/step since step 440: 1000 - 280 - 520 - 20 = 180 s left
-    assert check() is True and state["target_steps"] == 640 + int(180 / 1.5 * 0.95) and state["replans"] == 2
+    clock[0] += 20.0 + 201 * 1.25
+    _checkpoint(out, 441)
+    assert check() is False and state["target_steps"] == 734  # 728 would fit: within the 10 % tolerance
+    clock[0] += 147 * 2.0
+    _checkpoint(out, 588)  # 2 s/step since step 441: 1000 - 330 - 565.25 - 20 = 84.75 s left
+    assert check() is True and state["target_steps"] == 588 + int(84.75 / 2.0 * 0.95) == 628 and state["replans"] == 2
     state["replans"] = MAX_REPLANS  # each correction pays a start-up: a bounded number per run
-    check = trainer._replan_check("r", out, state, lambda: None, 1000.0, 640, clock[0])
-    clock[0] += 500.0
-    _checkpoint(out, 700)
-    assert check() is False and state["target_steps"] == 754
+    check = trainer._replan_check("r", out, state, lambda: None, 1000.0, 588, clock[0])
+    clock[0] += 100.0
+    _checkpoint(out, 600)
+    assert check() is False and state["target_steps"] == 628
 
-    # A correction worth less training than the restart it costs (its start-up, 56 s) is not made: 226 -> 233
-    # steps is 3.1 % but only 51 s at 7.35 s/step.
-    ledger2 = Ledger(tmp_path / "ledger2.jsonl")
-    ledger2.add(run="r", kind="train", wall_s=3000.0)
-    trainer2 = Trainer(Settings(), Layout(tmp_path / "wd2"), ledger2, say=lambda msg: None)
-    out2, state = tmp_path / "train2", {"target_steps": 226, "save_freq": 63, "startup_s": 56.0}
-    _checkpoint(out2, 204)
-    check = trainer2._replan_check("r", out2, state, lambda: None, 3335.0, 204, clock[0])
-    clock[0] += 56.0 + 6 * 7.35
-    _checkpoint(out2, 210)
-    assert check() is False and state["target_steps"] == 226 and state["measured_step_s"] == pytest.approx(7.35)
+
+def test_no_correction_from_a_short_stretch_or_worth_less_than_a_restart(tmp_path, monkeypatch):
+    from lerobot_hiervla.study import train as train_mod
+    from lerobot_hiervla.study.ledger import Ledger
+    from lerobot_hiervla.study.protocol import Layout, Settings
+    from lerobot_hiervla.study.train import Trainer
+
+    clock = [10_000.0]
+    monkeypatch.setattr(train_mod.time, "time", lambda: clock[0])
+    trainer = Trainer(Settings(), Layout(tmp_path / "wd"), Ledger(tmp_path / "ledger.jsonl"), say=lambda msg: None)
+    # A regular checkpoint 24 steps after a restart (406 -> 430 of a 665-step segment) times the start-up's
+    # first steps; the pace is measured from the segment's start at the next checkpoint instead.
+    out, state = tmp_path / "a", {"target_steps": 1071, "save_freq": 215, "startup_s": 30.0}
+    _checkpoint(out, 406)
+    check = trainer._replan_check("r", out, state, lambda: None, 700.0, 406, clock[0])
+    clock[0] += 30.0 + 24 * 0.45
+    _checkpoint(out, 430)
+    assert check() is False and "measured_step_s" not in state and state["target_steps"] == 1071
+    clock[0] += 215 * 0.6
+    _checkpoint(out, 645)
+    assert check() is True and state["measured_step_s"] == pytest.approx((24 * 0.45 + 215 * 0.6) / 239, abs=1e-4)
+
+    # 10.5 % off (1000 -> 1105 steps) but only 52.5 s of training at 0.5 s/step, less than a restart's 56 s.
+    out, state = tmp_path / "b", {"target_steps": 1000, "save_freq": 200, "startup_s": 56.0}
+    _checkpoint(out, 500)
+    check = trainer._replan_check("r", out, state, lambda: None, 428.0, 500, clock[0])
+    clock[0] += 56.0 + 100 * 0.5
+    _checkpoint(out, 600)
+    assert check() is False and state["target_steps"] == 1000 and state["measured_step_s"] == pytest.approx(0.5)
 
 
 def test_training_a_cut_lost_after_its_last_checkpoint_is_given_back(tmp_path):
