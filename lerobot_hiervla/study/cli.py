@@ -23,7 +23,7 @@ from pathlib import Path
 
 from lerobot_hiervla.study.protocol import (
     FROZEN_FOR_DATA, FROZEN_FOR_EVAL, FROZEN_FOR_MODELS, KNOWN_POLICIES, STEPS, Layout, Settings, parse_policy_flags,
-    quick_settings,
+    quick_settings, user_policy_flags,
 )
 
 
@@ -44,16 +44,12 @@ def check_and_store_settings(s: Settings, layout: Layout) -> None:
                     raise SettingsConflict(
                         f"--{k.replace('_', '-')}={getattr(s, k)} conflicts with {old[k]} used for the {what} in "
                         f"{layout.root}; use another --workdir or the same setting")
-        if layout.runs.exists():
-            for p in sorted(set(old.get("policy_flags", {})) | set(s.policy_flags)):
-                before, now = old.get("policy_flags", {}).get(p, []), s.policy_flags.get(p, [])
-                trained = [q for q in KNOWN_POLICIES if (q == p or (p == "hiervla" and q.startswith("hiervla_")))
-                           and layout.run(q).exists()]
-                if trained and before != now:
-                    raise SettingsConflict(
-                        f"--policy-flag for {p}: {now or 'none'} conflicts with {before or 'none'} used to train "
-                        f"{', '.join(trained)} in {layout.root}; give the same --policy-flag options on every rerun "
-                        f"(or use another --workdir)")
+        for q in (q for q in KNOWN_POLICIES if layout.run(q).exists()):  # a trained policy's flags are frozen
+            before, now = user_policy_flags(q, old.get("policy_flags", {})), user_policy_flags(q, s.policy_flags)
+            if before != now:
+                raise SettingsConflict(
+                    f"--policy-flag for {q}: {now or 'none'} conflicts with {before or 'none'} used to train it in "
+                    f"{layout.root}; give the same --policy-flag options on every rerun (or use another --workdir)")
     layout.root.mkdir(parents=True, exist_ok=True)
     tmp = layout.settings.with_suffix(".tmp")
     tmp.write_text(json.dumps(s.to_json(), indent=1))

@@ -207,10 +207,10 @@ def base_policy(name: str) -> str:
     return "hiervla" if name.startswith("hiervla") else name
 
 
-def user_policy_flags(policy: str, settings: Settings) -> list[str]:
+def user_policy_flags(policy: str, policy_flags: dict[str, list[str]]) -> list[str]:
     """The `--policy-flag` flags that apply to `policy` (an ablation gets HierVLA's, then its own)."""
     names = ["hiervla", policy] if base_policy(policy) == "hiervla" and policy != "hiervla" else [policy]
-    return [f for n in names for f in settings.policy_flags.get(n, [])]
+    return [f for n in names for f in policy_flags.get(n, [])]
 
 
 def parse_policy_flags(items: list[str]) -> dict[str, list[str]]:
@@ -227,7 +227,7 @@ def parse_policy_flags(items: list[str]) -> dict[str, list[str]]:
 
 def train_flags(policy: str, settings: Settings, layout: Layout) -> list[str]:
     """lerobot-train flags for `policy` (HierVLA: the flags shared by both stages), `--policy-flag`s last."""
-    return [*_study_flags(policy, settings, layout), *user_policy_flags(policy, settings)]
+    return [*_study_flags(policy, settings, layout), *user_policy_flags(policy, settings.policy_flags)]
 
 
 def _study_flags(policy: str, settings: Settings, layout: Layout) -> list[str]:

@@ -291,8 +291,9 @@ class Trainer:
         """A `stop_when` for a resumed segment: at each of its checkpoints the pace since the previous one
         (the first: since the segment started, less its start-up) gives the steps that fit the budget. If the
         plan is more than `REPLAN_TOLERANCE` off, by more steps than a restart's start-up would cost, measured
-        over at least `MIN_PACE_STRETCH` of the segment, the segment stops at that checkpoint and resumes with the steps that fit (at most `MAX_REPLANS` times per run): the calibration's short sample misjudges some runs by 10-40 %,
-        and a run cut by its deadline loses the steps after its last checkpoint and never finishes its LR
+        over at least `MIN_PACE_STRETCH` of the segment, the segment stops at that checkpoint and resumes with
+        the steps that fit (at most `MAX_REPLANS` times per run): the calibration's short sample misjudges some
+        runs by 10-40 %, and a run cut by its deadline loses the steps after its last checkpoint and never finishes its LR
         schedule."""
         startup = state.get("startup_s", 0.0)
         seen = {first_step: seg_start + startup}  # step -> when it was reached
