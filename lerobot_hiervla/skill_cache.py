@@ -10,6 +10,7 @@ settings — and every later epoch and run reads it back. Change any of those an
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import logging
@@ -17,6 +18,7 @@ import os
 from pathlib import Path
 
 import torch
+from lerobot.utils.constants import OBS_STATE
 from torch import Tensor
 
 
@@ -221,12 +223,36 @@ def _atomic_save(tensors: dict, path: Path, key: str) -> None:
     os.replace(tmp, path)
 
 
+# Consecutive frames read together for the cache: one video seek and one sequential decode serve them all,
+# where reading frame by frame pays a file open, a seek and a decode from the keyframe per frame and camera.
+FRAMES_PER_READ = 16
+
+
+def _run_starts(dataset, table, group: int) -> list[int]:
+    """Dataset rows (relative to the episode-filtered dataset) that start a run of `group` frames, each
+    episode cut into runs from its first frame, so the runs cover every frame exactly once."""
+    index = torch.from_numpy(dataset.hf_dataset.data.column("index").to_numpy())  # (N,) global frame index
+    return torch.nonzero(table.steps_into_episode(index) % group == 0).flatten().tolist()
+
+
+def _unroll_runs(items: list[dict], keys: tuple[str, ...]) -> dict:
+    """Collate runs into one batch of frames: each item holds `keys` as (G, ...) runs, padded past its
+    episode's end (`<key>_is_pad`); the padded frames are dropped. -> {key: (M, ...), "task", "index" (M,)}"""
+    frames = []
+    for item in items:
+        keep = ~item[f"{keys[0]}_is_pad"]  # (G,)
+        for j in torch.nonzero(keep).flatten().tolist():
+            frames.append({**{k: item[k][j] for k in keys}, "task": item["task"], "index": item["index"] + j})
+    return torch.utils.data.default_collate(frames)
+
+
 @torch.no_grad()
 def compute_all_skills(policy, dataset_meta, dataset_stats, table, rank: int = 0, world: int = 1,
                        num_workers: int | None = None) -> tuple[Tensor, Tensor]:
     """One pass of the frozen high level over the frames of the state table (this process's shard: every
-    `world`-th frame from `rank`), through the policy's own preprocessor and the VLM's inference dtype.
-    Returns (rows (M,) of the table, z (M, d))."""
+    `world`-th run of FRAMES_PER_READ frames from run `rank`), through the policy's own preprocessor and the
+    VLM's inference dtype. Returns (rows (M,) of the table, z (M, d))."""
+    import math
     import time
 
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -234,29 +260,41 @@ def compute_all_skills(policy, dataset_meta, dataset_stats, table, rank: int = 0
     from .processor_hiervla import make_hiervla_pre_post_processors
 
     cfg = policy.config
-    dataset = LeRobotDataset(dataset_meta.repo_id, root=dataset_meta.root, episodes=table.episodes)
-    shard = torch.utils.data.Subset(dataset, range(rank, len(dataset), world))
+    keys = (cfg.side_camera_key, cfg.wrist_camera_key, OBS_STATE)
+    run = [j / dataset_meta.fps for j in range(FRAMES_PER_READ)]  # (G,) offsets of one run, in seconds
+    dataset = LeRobotDataset(dataset_meta.repo_id, root=dataset_meta.root, episodes=table.episodes,
+                             delta_timestamps={k: run for k in keys})
+    shard = torch.utils.data.Subset(dataset, _run_starts(dataset, table, FRAMES_PER_READ)[rank::world])
     preprocessor, _ = make_hiervla_pre_post_processors(cfg, dataset_stats)
-    workers = min(2, os.cpu_count() or 1) if num_workers is None else num_workers
-    loader = torch.utils.data.DataLoader(shard, batch_size=cfg.skill_cache_batch_size, shuffle=False,
-                                         num_workers=workers)
+    # Loader processes pay off only with cores to spare beside the forward pass: on 2 cores they compete with
+    # it, and reading in the main process (the dataset decodes the two cameras in threads) was faster.
+    workers = (0 if (os.cpu_count() or 1) <= 2 else 2) if num_workers is None else num_workers
+    runs_per_batch = max(1, math.ceil(cfg.skill_cache_batch_size / FRAMES_PER_READ))
+    loader = torch.utils.data.DataLoader(shard, batch_size=runs_per_batch, shuffle=False, num_workers=workers,
+                                         collate_fn=functools.partial(_unroll_runs, keys=keys))
     rows, zs = [], []
     was_training = policy.high_level.training
     policy.high_level.eval()
-    logging.info("HierVLA skill cache: computing z for %d of %d frames (process %d of %d, %s)", len(shard),
-                 len(table), rank + 1, world, cfg.inference_dtype)
+    total = len(table) if world == 1 else None
+    logging.info("HierVLA skill cache: computing z for %s frames (%d runs of <= %d; process %d of %d, %s)",
+                 total if total is not None else "a shard of the", len(shard), FRAMES_PER_READ, rank + 1, world,
+                 cfg.inference_dtype)
     start, done, last_log = time.perf_counter(), 0, time.perf_counter()
     for raw in loader:
-        batch = preprocessor(raw)
-        with policy._vlm_context():
-            z = policy._skill(batch)
-        rows.append(table.rows(batch["index"]))
-        zs.append(z.float().cpu())
-        done += len(z)
-        if time.perf_counter() - last_log > 30 or done == len(shard):
+        for lo in range(0, len(raw["index"]), cfg.skill_cache_batch_size):  # (B, ...) VLM batches of a read
+            part = {k: v[lo : lo + cfg.skill_cache_batch_size] for k, v in raw.items()}
+            batch = preprocessor(part)
+            with policy._vlm_context():
+                z = policy._skill(batch)
+            rows.append(table.rows(batch["index"]))
+            zs.append(z.float().cpu())
+            done += len(z)
+        if time.perf_counter() - last_log > 30:
             rate = done / max(time.perf_counter() - start, 1e-9)
-            logging.info("HierVLA skill cache: %d/%d frames, %.1f frames/s", done, len(shard), rate)
+            logging.info("HierVLA skill cache: %d frames, %.1f frames/s", done, rate)
             last_log = time.perf_counter()
+    seconds = time.perf_counter() - start
+    logging.info("HierVLA skill cache: %d frames in %.0f s, %.1f frames/s", done, seconds, done / max(seconds, 1e-9))
     policy.high_level.train(was_training)
     if not zs:
         return torch.zeros(0, dtype=torch.long), torch.zeros(0, cfg.skill_dim)

@@ -213,6 +213,30 @@ def test_skill_cache_equals_direct_high_level_and_is_reused(tiny_vlm, tiny_datas
     assert cache_key(again, tiny_dataset.root) != files[0].stem
 
 
+def test_skill_cache_of_a_video_dataset_equals_frame_by_frame_z(tiny_vlm, stage1_checkpoint, tmp_path):
+    """The cache reads runs of consecutive frames; every frame's z must equal z of that frame read alone,
+    across run boundaries (21 frames = a run of 16 + a run of 5) and episode boundaries."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_hiervla.skill_cache import FRAMES_PER_READ
+    from lerobot_hiervla.synthetic import make_synthetic_libero_dataset
+
+    frames = FRAMES_PER_READ + 5
+    videos = make_synthetic_libero_dataset(tmp_path / "videos", episodes=2, frames=frames, use_videos=True)
+    cfg = tiny_config(tiny_vlm, stage="control", skill_checkpoint=str(stage1_checkpoint),
+                      skill_cache_dir=str(tmp_path / "cache"))
+    policy = make_tiny_policy(cfg, videos)
+    policy.forward(train_batch(cfg, videos, [0, frames + 3]))
+    cache = policy._skill_cache
+    plain = LeRobotDataset(videos.repo_id, root=videos.root)  # frame by frame, no runs
+    every = list(range(2 * frames))
+    batch = preprocess(cfg, plain, torch.utils.data.default_collate([plain[i] for i in every]))
+    with torch.no_grad():
+        direct = policy._skill(batch)
+    torch.testing.assert_close(cache.lookup(torch.tensor(every), policy.state_table()), direct,
+                               rtol=1e-4, atol=1e-5)
+
+
 def _obs(cfg, tiny_dataset, frames):
     batch = preprocess(cfg, tiny_dataset, torch.utils.data.default_collate([tiny_dataset[i] for i in frames]))
     return {k: v for k, v in batch.items() if k.startswith("observation")}
