@@ -228,11 +228,14 @@ def _atomic_save(tensors: dict, path: Path, key: str) -> None:
 FRAMES_PER_READ = 16
 
 
-def _run_starts(dataset, table, group: int) -> list[int]:
-    """Dataset rows (relative to the episode-filtered dataset) that start a run of `group` frames, each
-    episode cut into runs from its first frame, so the runs cover every frame exactly once."""
+def _runs(dataset, table, group: int) -> tuple[list[int], list[int]]:
+    """(first rows, lengths) of runs of at most `group` frames that cover every frame exactly once, each
+    episode cut into runs from its first frame; rows are relative to the episode-filtered dataset."""
     index = torch.from_numpy(dataset.hf_dataset.data.column("index").to_numpy())  # (N,) global frame index
-    return torch.nonzero(table.steps_into_episode(index) % group == 0).flatten().tolist()
+    starts = torch.nonzero(table.steps_into_episode(index) % group == 0).flatten()  # (R,)
+    first = index[starts]
+    lengths = torch.clamp(table.episode_last[table.rows(first)] - first + 1, max=group)  # (R,)
+    return starts.tolist(), lengths.tolist()
 
 
 def _unroll_runs(items: list[dict], keys: tuple[str, ...]) -> dict:
@@ -264,7 +267,9 @@ def compute_all_skills(policy, dataset_meta, dataset_stats, table, rank: int = 0
     run = [j / dataset_meta.fps for j in range(FRAMES_PER_READ)]  # (G,) offsets of one run, in seconds
     dataset = LeRobotDataset(dataset_meta.repo_id, root=dataset_meta.root, episodes=table.episodes,
                              delta_timestamps={k: run for k in keys})
-    shard = torch.utils.data.Subset(dataset, _run_starts(dataset, table, FRAMES_PER_READ)[rank::world])
+    starts, lengths = _runs(dataset, table, FRAMES_PER_READ)
+    shard = torch.utils.data.Subset(dataset, starts[rank::world])
+    total = sum(lengths[rank::world])  # frames of this shard
     preprocessor, _ = make_hiervla_pre_post_processors(cfg, dataset_stats)
     # Loader processes pay off only with cores to spare beside the forward pass: on 2 cores they compete with
     # it, and reading in the main process (the dataset decodes the two cameras in threads) was faster.
@@ -275,10 +280,8 @@ def compute_all_skills(policy, dataset_meta, dataset_stats, table, rank: int = 0
     rows, zs = [], []
     was_training = policy.high_level.training
     policy.high_level.eval()
-    total = len(table) if world == 1 else None
-    logging.info("HierVLA skill cache: computing z for %s frames (%d runs of <= %d; process %d of %d, %s)",
-                 total if total is not None else "a shard of the", len(shard), FRAMES_PER_READ, rank + 1, world,
-                 cfg.inference_dtype)
+    logging.info("HierVLA skill cache: computing z for %d of %d frames (%d runs of <= %d; process %d of %d, %s)",
+                 total, len(table), len(shard), FRAMES_PER_READ, rank + 1, world, cfg.inference_dtype)
     start, done, last_log = time.perf_counter(), 0, time.perf_counter()
     for raw in loader:
         for lo in range(0, len(raw["index"]), cfg.skill_cache_batch_size):  # (B, ...) VLM batches of a read
@@ -289,12 +292,10 @@ def compute_all_skills(policy, dataset_meta, dataset_stats, table, rank: int = 0
             rows.append(table.rows(batch["index"]))
             zs.append(z.float().cpu())
             done += len(z)
-        if time.perf_counter() - last_log > 30:
+        if time.perf_counter() - last_log > 30 or done == total:  # hiervla-study reads these lines
             rate = done / max(time.perf_counter() - start, 1e-9)
-            logging.info("HierVLA skill cache: %d frames, %.1f frames/s", done, rate)
+            logging.info("HierVLA skill cache: %d/%d frames, %.1f frames/s", done, total, rate)
             last_log = time.perf_counter()
-    seconds = time.perf_counter() - start
-    logging.info("HierVLA skill cache: %d frames in %.0f s, %.1f frames/s", done, seconds, done / max(seconds, 1e-9))
     policy.high_level.train(was_training)
     if not zs:
         return torch.zeros(0, dtype=torch.long), torch.zeros(0, cfg.skill_dim)

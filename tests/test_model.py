@@ -213,13 +213,19 @@ def test_skill_cache_equals_direct_high_level_and_is_reused(tiny_vlm, tiny_datas
     assert cache_key(again, tiny_dataset.root) != files[0].stem
 
 
-def test_skill_cache_of_a_video_dataset_equals_frame_by_frame_z(tiny_vlm, stage1_checkpoint, tmp_path):
+def test_skill_cache_of_a_video_dataset_equals_frame_by_frame_z(tiny_vlm, stage1_checkpoint, tmp_path, caplog):
     """The cache reads runs of consecutive frames; every frame's z must equal z of that frame read alone,
-    across run boundaries (21 frames = a run of 16 + a run of 5) and episode boundaries."""
+    across run boundaries (21 frames = a run of 16 + a run of 5) and episode boundaries. Its progress lines
+    are what hiervla-study reads to plan a stage-2 budget."""
+    import logging
+
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from lerobot_hiervla.skill_cache import FRAMES_PER_READ
+    from lerobot_hiervla.study.train import skill_cache_build_s
     from lerobot_hiervla.synthetic import make_synthetic_libero_dataset
+
+    caplog.set_level(logging.INFO)
 
     frames = FRAMES_PER_READ + 5
     videos = make_synthetic_libero_dataset(tmp_path / "videos", episodes=2, frames=frames, use_videos=True)
@@ -235,6 +241,10 @@ def test_skill_cache_of_a_video_dataset_equals_frame_by_frame_z(tiny_vlm, stage1
         direct = policy._skill(batch)
     torch.testing.assert_close(cache.lookup(torch.tensor(every), policy.state_table()), direct,
                                rtol=1e-4, atol=1e-5)
+    log = tmp_path / "train.log"
+    log.write_text("$ lerobot-train ...\n" + caplog.text)
+    assert f"{2 * frames}/{2 * frames} frames" in caplog.text
+    assert skill_cache_build_s(log) > 0  # the study sees the build and charges it once
 
 
 def _obs(cfg, tiny_dataset, frames):
