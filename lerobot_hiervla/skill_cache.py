@@ -15,6 +15,7 @@ import hashlib
 import json
 import logging
 import os
+import time
 from pathlib import Path
 
 import torch
@@ -170,6 +171,7 @@ class SkillCache:
         # a barrier the first process joins the shards into the cache file, atomically again, so nobody ever
         # reads a half-written cache and a crash leaves only shard files that no later run trusts.
         shard_path = path.with_name(f"{path.stem}.shard{rank}of{world}.safetensors")
+        build_start = time.time()
         rows, z = compute_all_skills(policy, dataset_meta, dataset_stats, table, rank, world, num_workers)
         _atomic_save({"rows": rows, "z": z}, shard_path, key)
         _barrier(world)
@@ -183,7 +185,11 @@ class SkillCache:
             if torch.isnan(z_all).any():
                 raise RuntimeError("skill cache: some dataset frames were not visited; is the dataset complete?")
             _atomic_save({"z": z_all, "index": table.index.clone()}, path, key)
-            logging.info("HierVLA skill cache written: %s (%d frames, %d process(es))", path, len(table), world)
+            record = {"frames": len(table), "processes": world, "build_s": round(time.time() - build_start, 1),
+                      "finished_unix": round(time.time(), 1)}
+            _atomic_write_text(build_record_path(path), json.dumps(record, indent=1))
+            logging.info("HierVLA skill cache written: %s (%d frames, %d process(es), %.0f s)", path, len(table),
+                         world, record["build_s"])
         _barrier(world)
         loaded = cls._load(path, table)
         if loaded is None:
@@ -213,6 +219,19 @@ def _rank_and_world() -> tuple[int, int]:
 def _barrier(world: int) -> None:
     if world > 1:
         torch.distributed.barrier()
+
+
+def build_record_path(cache_path: Path) -> Path:
+    """The JSON beside a cache file that records its build: {"frames", "processes", "build_s" (the first process's
+    wall seconds from opening the dataset to writing the file), "finished_unix"}. Tools that budget
+    a training run (hiervla-study) read the build's cost from it rather than from the log."""
+    return cache_path.with_name(f"{cache_path.stem}.build.json")
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
 
 
 def _atomic_save(tensors: dict, path: Path, key: str) -> None:
@@ -256,7 +275,6 @@ def compute_all_skills(policy, dataset_meta, dataset_stats, table, rank: int = 0
     `world`-th run of FRAMES_PER_READ frames from run `rank`), through the policy's own preprocessor and the
     VLM's inference dtype. Returns (rows (M,) of the table, z (M, d))."""
     import math
-    import time
 
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -292,7 +310,7 @@ def compute_all_skills(policy, dataset_meta, dataset_stats, table, rank: int = 0
             rows.append(table.rows(batch["index"]))
             zs.append(z.float().cpu())
             done += len(z)
-        if time.perf_counter() - last_log > 30 or done == total:  # hiervla-study reads these lines
+        if time.perf_counter() - last_log > 30 or done == total:
             rate = done / max(time.perf_counter() - start, 1e-9)
             logging.info("HierVLA skill cache: %d/%d frames, %.1f frames/s", done, total, rate)
             last_log = time.perf_counter()

@@ -215,13 +215,15 @@ def test_skill_cache_equals_direct_high_level_and_is_reused(tiny_vlm, tiny_datas
 
 def test_skill_cache_of_a_video_dataset_equals_frame_by_frame_z(tiny_vlm, stage1_checkpoint, tmp_path, caplog):
     """The cache reads runs of consecutive frames; every frame's z must equal z of that frame read alone,
-    across run boundaries (21 frames = a run of 16 + a run of 5) and episode boundaries. Its progress lines
-    are what hiervla-study reads to plan a stage-2 budget."""
+    across run boundaries (21 frames = a run of 16 + a run of 5) and episode boundaries. Its build record is
+    what hiervla-study reads to plan a stage-2 budget."""
+    import json
     import logging
+    import time
 
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from lerobot_hiervla.skill_cache import FRAMES_PER_READ
+    from lerobot_hiervla.skill_cache import FRAMES_PER_READ, build_record_path
     from lerobot_hiervla.study.train import skill_cache_build_s
     from lerobot_hiervla.synthetic import make_synthetic_libero_dataset
 
@@ -232,6 +234,7 @@ def test_skill_cache_of_a_video_dataset_equals_frame_by_frame_z(tiny_vlm, stage1
     cfg = tiny_config(tiny_vlm, stage="control", skill_checkpoint=str(stage1_checkpoint),
                       skill_cache_dir=str(tmp_path / "cache"))
     policy = make_tiny_policy(cfg, videos)
+    before = time.time()
     policy.forward(train_batch(cfg, videos, [0, frames + 3]))
     cache = policy._skill_cache
     plain = LeRobotDataset(videos.repo_id, root=videos.root)  # frame by frame, no runs
@@ -241,10 +244,12 @@ def test_skill_cache_of_a_video_dataset_equals_frame_by_frame_z(tiny_vlm, stage1
         direct = policy._skill(batch)
     torch.testing.assert_close(cache.lookup(torch.tensor(every), policy.state_table()), direct,
                                rtol=1e-4, atol=1e-5)
-    log = tmp_path / "train.log"
-    log.write_text("$ lerobot-train ...\n" + caplog.text)
     assert f"{2 * frames}/{2 * frames} frames" in caplog.text
-    assert skill_cache_build_s(log) > 0  # the study sees the build and charges it once
+    record = json.loads(build_record_path(cache.path).read_text())
+    assert record["frames"] == 2 * frames and record["processes"] == 1 and record["build_s"] > 0
+    # The study charges the build to the segment that made it, and not to a segment that starts later.
+    assert skill_cache_build_s(tmp_path / "cache", before) == record["build_s"]
+    assert skill_cache_build_s(tmp_path / "cache", time.time() + 1) == 0.0
 
 
 def _obs(cfg, tiny_dataset, frames):

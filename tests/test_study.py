@@ -133,16 +133,25 @@ def test_rerun_skips_everything_and_conflicts_are_refused(killed_then_resumed):
 
 
 def test_the_plan_fits_the_budget_and_pays_the_skill_cache_build_once(tmp_path):
+    import json
+
+    from lerobot_hiervla.skill_cache import build_record_path
     from lerobot_hiervla.study.train import plan_steps, skill_cache_build_s, step_seconds
 
     log = tmp_path / "train.log"
     old = "\n$ lerobot-train (an earlier attempt)\n" + "step:1 updt_s:9.000 data_s:1.000\n" * 40
-    cache = ("HierVLA skill cache: 15000/30000 frames, 50.0 frames/s\n"
-             "HierVLA skill cache: 30000/30000 frames, 50.0 frames/s\n")
     steps = "".join(f"step:{i} updt_s:{0.9 if i <= 15 else 0.5:.3f} data_s:0.020\n" for i in range(1, 41))
-    log.write_text(old + "\n$ lerobot-train --steps=40\n" + cache + steps)
+    log.write_text(old + "\n$ lerobot-train --steps=40\n" + steps)
     assert step_seconds(log) == pytest.approx(0.52)  # newest segment only, its warm-up steps left out
-    assert skill_cache_build_s(log) == pytest.approx(600.0)
+    # Two caches in the study's cache folder: one built by an earlier run, one by this calibration (from t=1000).
+    caches = tmp_path / "skill_cache"
+    caches.mkdir()
+    for name, build_s, finished in (("earlier", 300.0, 900.0), ("this_run", 600.0, 1650.0)):
+        (caches / f"{name}.safetensors").write_bytes(b"")
+        build_record_path(caches / f"{name}.safetensors").write_text(
+            json.dumps({"frames": 30000, "processes": 1, "build_s": build_s, "finished_unix": finished}))
+    assert skill_cache_build_s(caches, since_unix=1000.0) == pytest.approx(600.0)
+    assert skill_cache_build_s(caches, since_unix=2000.0) == 0.0  # a later segment read the cache back
     # 1600 s budget; calibration: 40 steps (20.8 s), 600 s of cache build and 30 s of start-up
     target, startup = plan_steps(1600.0, 650.8, 40, 0.52, one_off_s=600.0)
     assert startup == pytest.approx(30.0)  # the resumed segment pays the start-up again, not the cache build
@@ -159,6 +168,57 @@ def _checkpoint(out, step):  # laid out as lerobot-train writes one
     last = out / "checkpoints" / "last"
     last.unlink(missing_ok=True)
     last.symlink_to(d.name)
+
+
+def test_a_calibration_that_builds_the_skill_cache_is_charged_the_build_once(tmp_path, monkeypatch):
+    """A whole run through the Trainer, lerobot-train replaced by a fake that takes simulated time: the
+    calibration builds a skill cache (500 s) beside a cache another run built earlier (not its cost)."""
+    from lerobot_hiervla.skill_cache import build_record_path
+    from lerobot_hiervla.study import train as train_mod
+    from lerobot_hiervla.study.ledger import Ledger
+    from lerobot_hiervla.study.protocol import Layout, Settings
+    from lerobot_hiervla.study.train import CALIB_STEPS, Trainer
+
+    clock = [10_000.0]
+    monkeypatch.setattr(train_mod.time, "time", lambda: clock[0])
+    layout = Layout(tmp_path / "wd")
+    layout.skill_cache.mkdir(parents=True)
+    out = layout.run("r") / "train"
+
+    def write_cache(name, build_s):  # a cache file and its build record, finished now
+        (layout.skill_cache / f"{name}.safetensors").write_bytes(b"")
+        build_record_path(layout.skill_cache / f"{name}.safetensors").write_text(json.dumps(
+            {"frames": 100, "processes": 1, "build_s": build_s, "finished_unix": clock[0]}))
+
+    write_cache("another_run", 300.0)
+    clock[0] += 10.0
+
+    def fake_lerobot_train(cmd, log, env, ledger, record, heartbeat, deadline=None, progress=None, **_):
+        steps = int(next(a for a in cmd if a.startswith("--steps=")).split("=")[1])
+        start_step = max(train_mod.checkpoints(out), default=0)
+        wall = 30.0 + (steps - start_step) * 0.5  # 30 s start-up, 0.5 s/step
+        if record["kind"] == "calibrate":
+            wall += 500.0
+            clock[0] += 500.0
+            write_cache("this_run", 500.0)
+        log.parent.mkdir(parents=True, exist_ok=True)
+        with open(log, "a") as f:
+            f.write(f"\n$ {' '.join(map(str, cmd))}\n" + "step:1 updt_s:0.480 data_s:0.020\n" * (steps - start_step))
+        clock[0] += wall - (500.0 if record["kind"] == "calibrate" else 0.0)
+        _checkpoint(out, steps)
+        (out / "checkpoints" / "last" / "pretrained_model" / "train_config.json").write_text("{}")
+        progress()
+        rec = {**record, "wall_s": wall, "returncode": 0, "stopped_at_deadline": False, "stopped_early": False}
+        ledger.add(**rec)
+        return rec
+
+    monkeypatch.setattr(train_mod, "run_logged", fake_lerobot_train)
+    trainer = Trainer(Settings(), layout, Ledger(tmp_path / "ledger.jsonl"), say=lambda msg: None)
+    state = trainer.run("r", [], 2000.0)
+    calib_wall = 30.0 + CALIB_STEPS * 0.5 + 500.0
+    assert state["skill_cache_build_s"] == 500.0 and state["startup_s"] == pytest.approx(30.0)
+    assert state["target_steps"] == CALIB_STEPS + int((2000.0 - calib_wall - 30.0) / 0.5 * 0.95)
+    assert state["done"] and state["finished_by"] == "steps" and state["steps_reached"] == state["target_steps"]
 
 
 def test_a_misjudged_plan_is_corrected_at_a_checkpoint(tmp_path, monkeypatch):

@@ -127,14 +127,20 @@ def step_seconds(log: Path, warmup: int = CALIB_WARMUP) -> float | None:
     return statistics.median(times) if times else None
 
 
-def skill_cache_build_s(log: Path) -> float:
-    """Seconds the newest segment spent building HierVLA's stage-2 skill cache (from its progress lines).
-    A resumed segment reads the cache back instead, so this part of the start-up is paid only once."""
-    found = re.findall(r"HierVLA skill cache: (\d+)/\d+ frames, ([\d.]+) frames/s", last_segment(log))
-    if not found:
-        return 0.0
-    done, rate = found[-1]
-    return int(done) / float(rate) if float(rate) > 0 else 0.0
+def skill_cache_build_s(cache_dir: Path, since_unix: float) -> float:
+    """Seconds spent building HierVLA's stage-2 skill caches that were finished after `since_unix` (the
+    calibration segment's start), from the build records the cache writes beside itself. A resumed segment
+    reads the cache back instead, so this part of the start-up is paid only once."""
+    from lerobot_hiervla.skill_cache import build_record_path
+
+    total = 0.0
+    for cache in sorted(Path(cache_dir).glob("*.safetensors")):
+        record_path = build_record_path(cache)
+        if record_path.is_file():
+            record = json.loads(record_path.read_text())
+            if record["finished_unix"] >= since_unix:
+                total += float(record["build_s"])
+    return total
 
 
 def replans(state: dict) -> int:
@@ -232,7 +238,7 @@ class Trainer:
             if target is None and last is not None and fixed is None:  # calibrated: plan the rest
                 per_step = step_seconds(log, 0 if self.s.quick else CALIB_WARMUP) or 1.0
                 calib_wall = self.ledger.wall_s(name)
-                cache_s = skill_cache_build_s(log)
+                cache_s = skill_cache_build_s(self.L.skill_cache, state.get("calibration_started_unix", math.inf))
                 target, startup = plan_steps(budget_s, calib_wall, step_now, per_step, cache_s)
                 state.update(target_steps=target, save_freq=max(1, math.ceil(target / self.s.n_checkpoints)),
                              per_step_s=round(per_step, 4), startup_s=round(startup, 1),
@@ -257,7 +263,9 @@ class Trainer:
                 save_freq = math.ceil(fixed / self.s.n_checkpoints) if fixed else calib
                 if fixed:
                     state.update(target_steps=fixed, save_freq=save_freq)
-                    save_state()
+                else:
+                    state["calibration_started_unix"] = time.time()  # caches built after it are its one-off cost
+                save_state()
                 self.say(f"[train] {name}: start ({'fixed ' + str(fixed) if fixed else 'calibration'} steps)")
                 segment([*base, f"--steps={first}", f"--save_freq={save_freq}",
                          f"--log_freq={LOG_FREQ if fixed else 1}"], "train" if fixed else "calibrate",
