@@ -90,6 +90,8 @@ def test_two_processes_train_both_stages_like_one(tiny_vlm, tiny_dataset, tmp_pa
 @pytest.mark.slow
 def test_skill_cache_command_builds_in_two_processes_and_training_reuses_it(tiny_vlm, tiny_dataset,
                                                                             stage1_checkpoint, tmp_path):
+    from lerobot_hiervla.skill_cache import build_record_path
+
     cache = tmp_path / "cache"
     cmd = [BIN / "torchrun", "--nproc_per_node=2", f"--master_port={_free_port()}", BIN / "hiervla-skill-cache",
            f"--policy.skill_checkpoint={stage1_checkpoint}", f"--dataset.repo_id={tiny_dataset.repo_id}",
@@ -99,7 +101,10 @@ def test_skill_cache_command_builds_in_two_processes_and_training_reuses_it(tiny
     assert res.returncode == 0, (res.stdout + res.stderr)[-4000:]
     info = json.loads(res.stdout.strip().splitlines()[-1])
     assert info["frames"] == tiny_dataset.num_frames and not info["reused"] and info["frames_per_s"] > 0
-    assert [p.name for p in cache.iterdir()] == [Path(info["path"]).name]  # no shard left behind
+    built = Path(info["path"])
+    assert sorted(p.name for p in cache.iterdir()) == sorted([built.name, build_record_path(built).name])  # no shard
+    record = json.loads(build_record_path(built).read_text())
+    assert record["frames"] == tiny_dataset.num_frames and record["processes"] == 2 and record["build_s"] > 0
     assert "frames/s" in res.stderr and "2 process(es)" in res.stderr
     same_as_fixture = ["--policy.eef_history_length=3", "--policy.waypoint_hidden_dim=32", "--policy.waypoint_layers=2"]
     _, log = _train("control", 1, 8, tiny_vlm, tiny_dataset, tmp_path / "s2",
