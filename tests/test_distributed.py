@@ -74,7 +74,8 @@ def test_two_processes_train_both_stages_like_one(tiny_vlm, tiny_dataset, tmp_pa
     _, log2 = _train("control", 2, 4, tiny_vlm, tiny_dataset, tmp_path / "s2_two",
                      [f"--policy.skill_checkpoint={s1}", f"--policy.skill_cache_dir={cache}"])
     files = sorted(p.name for p in cache.iterdir())
-    assert len(files) == 1 and files[0].endswith(".safetensors") and "shard" not in files[0], files
+    assert len(files) == 2 and files[1].endswith(".safetensors") and "shard" not in files[1], files
+    assert files[0] == files[1].replace(".safetensors", ".build.json"), files  # the cache and its build record
     assert "2 process(es)" in log2 and "flow_loss:" in log2
     _, log3 = _train("control", 1, 8, tiny_vlm, tiny_dataset, tmp_path / "s2_one",
                      [f"--policy.skill_checkpoint={s1}", f"--policy.skill_cache_dir={cache}"])
