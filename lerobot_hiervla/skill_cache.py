@@ -22,6 +22,8 @@ import torch
 from lerobot.utils.constants import OBS_STATE
 from torch import Tensor
 
+from lerobot_hiervla.atomic_io import atomic_write, atomic_write_text
+
 
 # Fields of HierVLAConfig that change the high level's output, hence must match the stage-1 checkpoint.
 HIGH_LEVEL_FIELDS = (
@@ -187,7 +189,7 @@ class SkillCache:
             _atomic_save({"z": z_all, "index": table.index.clone()}, path, key)
             record = {"frames": len(table), "processes": world, "build_s": round(time.time() - build_start, 1),
                       "finished_unix": round(time.time(), 1)}
-            _atomic_write_text(build_record_path(path), json.dumps(record, indent=1))
+            atomic_write_text(build_record_path(path), json.dumps(record, indent=1))
             logging.info("HierVLA skill cache written: %s (%d frames, %d process(es), %.0f s)", path, len(table),
                          world, record["build_s"])
         _barrier(world)
@@ -228,18 +230,11 @@ def build_record_path(cache_path: Path) -> Path:
     return cache_path.with_name(f"{cache_path.stem}.build.json")
 
 
-def _atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def _atomic_save(tensors: dict, path: Path, key: str) -> None:
     from safetensors.torch import save_file
 
-    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")  # per process: two writers never share a file
-    save_file({k: v.contiguous() for k, v in tensors.items()}, str(tmp), metadata={"key": key})
-    os.replace(tmp, path)
+    atomic_write(path, lambda tmp: save_file({k: v.contiguous() for k, v in tensors.items()}, str(tmp),
+                                             metadata={"key": key}))
 
 
 # Consecutive frames read together for the cache: one video seek and one sequential decode serve them all,

@@ -18,19 +18,19 @@ import json
 import logging
 import os
 import sys
-import time
 from pathlib import Path
 
 
 def build_cache(skill_checkpoint: str, repo_id: str, root: str | None = None, cache_dir: str | None = None,
                 inference_dtype: str | None = None, device: str = "cpu", batch_size: int | None = None,
                 num_workers: int | None = None) -> dict:
-    """Build (or find) the skill cache; returns {"path", "frames", "seconds", "frames_per_s", "reused"}."""
+    """Build (or find) the skill cache; returns {"path", "frames", "reused"}, and for a build also
+    {"build_s", "processes", "frames_per_s"} from the cache's own `<key>.build.json` record."""
     from lerobot.configs import PreTrainedConfig
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 
     from .modeling_hiervla import HierVLAPolicy
-    from .skill_cache import SkillCache, cache_key, default_cache_dir, resolve_checkpoint
+    from .skill_cache import SkillCache, build_record_path, cache_key, default_cache_dir, resolve_checkpoint
 
     folder = resolve_checkpoint(skill_checkpoint)
     cfg = PreTrainedConfig.from_pretrained(folder)
@@ -47,12 +47,15 @@ def build_cache(skill_checkpoint: str, repo_id: str, root: str | None = None, ca
     key = cache_key(policy, Path(meta.root))
     path = Path(cfg.skill_cache_dir or default_cache_dir()) / f"{key}.safetensors"
     reused = path.is_file()
-    start = time.perf_counter()
     cache = SkillCache.build_or_load(policy, meta, meta.stats, num_workers=num_workers)
-    seconds = time.perf_counter() - start
     frames = int(cache.z.shape[0])
-    return {"path": str(cache.path), "frames": frames, "seconds": round(seconds, 2), "reused": reused,
-            "frames_per_s": None if reused else round(frames / max(seconds, 1e-9), 2)}
+    info = {"path": str(cache.path), "frames": frames, "reused": reused}
+    if not reused:
+        # The cache times its own build (the study's planner reads the same record): one clock, not two.
+        record = json.loads(build_record_path(cache.path).read_text())
+        info.update(build_s=record["build_s"], processes=record["processes"],
+                    frames_per_s=round(frames / max(record["build_s"], 0.1), 2))
+    return info
 
 
 def _init_distributed() -> None:

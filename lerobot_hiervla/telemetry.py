@@ -20,6 +20,8 @@ from dataclasses import dataclass, field
 
 from torch import Tensor
 
+from lerobot_hiervla.atomic_io import atomic_write_text
+
 
 def summarise(latencies_s: list[float]) -> dict[str, float]:
     if not latencies_s:
@@ -69,10 +71,7 @@ class EpisodeTelemetry:
         with self._lock:
             self.episodes.append(episode.summary())
             if self.path:
-                tmp = f"{self.path}.{threading.get_ident()}.tmp"
-                with open(tmp, "w") as f:
-                    json.dump({"episodes": self.episodes}, f, indent=1)
-                os.replace(tmp, self.path)
+                atomic_write_text(self.path, json.dumps({"episodes": self.episodes}, indent=1))
 
     def __getstate__(self):  # a lock cannot be copied; a copy gets its own
         return {k: v for k, v in self.__dict__.items() if k != "_lock"}

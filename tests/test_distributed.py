@@ -106,6 +106,7 @@ def test_skill_cache_command_builds_in_two_processes_and_training_reuses_it(tiny
     assert sorted(p.name for p in cache.iterdir()) == sorted([built.name, build_record_path(built).name])  # no shard
     record = json.loads(build_record_path(built).read_text())
     assert record["frames"] == tiny_dataset.num_frames and record["processes"] == 2 and record["build_s"] > 0
+    assert (info["build_s"], info["processes"]) == (record["build_s"], 2)  # the command reports the cache's record
     assert "frames/s" in res.stderr and "2 process(es)" in res.stderr
     same_as_fixture = ["--policy.eef_history_length=3", "--policy.waypoint_hidden_dim=32", "--policy.waypoint_layers=2"]
     _, log = _train("control", 1, 8, tiny_vlm, tiny_dataset, tmp_path / "s2",

@@ -27,6 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
+from lerobot_hiervla.atomic_io import atomic_write
+
 SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90")
 N_TASKS = {"libero_spatial": 10, "libero_object": 10, "libero_goal": 10, "libero_10": 10, "libero_90": 90}
 N_INIT_STATES = 50  # every LIBERO task ships 50 init states
@@ -61,6 +63,11 @@ def _task_env(suite: str, task_id: int, image_size: int):
     return _ENV_CACHE[key]
 
 
+def _savez(path: Path, arrays: dict) -> None:
+    with open(path, "wb") as f:  # a file object: np.savez would add ".npz" to a path without it
+        np.savez(f, **arrays)
+
+
 def produce_episode(job: dict) -> dict:
     """Try the expert on one init state up to `max_attempts` times; stage a success as .npz.
 
@@ -80,9 +87,8 @@ def produce_episode(job: dict) -> dict:
         out["sim_seconds"] += ep.sim_seconds
         if ep.success:
             path = Path(job["staging"]) / f"{job['suite']}_t{job['task_id']}_i{job['init_state_index']}.npz"
-            tmp = path.with_suffix(".tmp.npz")
-            np.savez(tmp, action=ep.actions, **{"observation.state": ep.states}, **ep.frames)
-            os.replace(tmp, path)
+            arrays = {"action": ep.actions, "observation.state": ep.states, **ep.frames}
+            atomic_write(path, lambda tmp: _savez(tmp, arrays))
             out.update(success=True, seed=s, length=ep.steps, path=str(path))
             return out
         out["reasons"].append(ep.reason)

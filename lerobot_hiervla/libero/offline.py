@@ -20,6 +20,8 @@ import os
 import sys
 from pathlib import Path
 
+from lerobot_hiervla.atomic_io import atomic_write_text
+
 CONFIG_KEYS = ("benchmark_root", "bddl_files", "init_states", "datasets", "assets")
 MANAGED_KEY = "written_by_lerobot_hiervla"
 
@@ -141,10 +143,7 @@ def ensure_libero_config(verbose: bool = False) -> Path:
     if not path.exists() or stale:
         cfg = {**expected_config(), MANAGED_KEY: True}
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".yaml.tmp")
-        with open(tmp, "w") as f:
-            yaml.safe_dump(cfg, f)
-        os.replace(tmp, path)
+        atomic_write_text(path, yaml.safe_dump(cfg))
         if verbose:
             print(f"wrote LIBERO config {path} (assets: {cfg['assets']})")
     return path

@@ -20,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
+from lerobot_hiervla.atomic_io import atomic_write_text
+
 FPS = 20  # LIBERO's control rate (control_freq); also the dataset fps
 NUM_SETTLE_STEPS = 10  # LiberoEnv.num_steps_wait
 IMAGE_SIZE = 256
@@ -266,6 +268,4 @@ class DemoWriter:
 
     def _write_meta(self) -> None:
         self.meta_path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = self.meta_path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(self.meta, indent=1))
-        os.replace(tmp, self.meta_path)  # atomic: a crash leaves the old or the new file, never half
+        atomic_write_text(self.meta_path, json.dumps(self.meta, indent=1))

@@ -19,6 +19,8 @@ import subprocess
 import time
 from pathlib import Path
 
+from lerobot_hiervla.atomic_io import atomic_write_text
+
 HEARTBEAT_S = float(os.environ.get("HIERVLA_STUDY_HEARTBEAT_S", "5"))
 _PR_SET_PDEATHSIG = 1
 
@@ -102,9 +104,7 @@ def run_logged(cmd: list[str], log: Path, env: dict, ledger: Ledger, record: dic
             now = time.time()
             beat = {"record": record, "start": start, "last": now, "pid": proc.pid,
                     "step": progress() if progress else None}
-            tmp = heartbeat.with_suffix(".tmp")
-            tmp.write_text(json.dumps(beat))
-            os.replace(tmp, heartbeat)
+            atomic_write_text(heartbeat, json.dumps(beat))
             early = stop_when is not None and stop_when()
             if early or (deadline is not None and now >= deadline):
                 stopped = not early

@@ -28,6 +28,7 @@ import statistics
 import time
 from pathlib import Path
 
+from lerobot_hiervla.atomic_io import atomic_write_text
 from lerobot_hiervla.study.ledger import Ledger, run_logged, tail
 from lerobot_hiervla.study.protocol import (
     HIERVLA_STAGE1_SHARE, REPO_ID, Layout, Settings, base_policy, bin_path, hiervla_stage_flags,
@@ -202,9 +203,7 @@ class Trainer:
         calib = 5 if self.s.quick else CALIB_STEPS
 
         def save_state():
-            tmp = state_path.with_suffix(".tmp")
-            tmp.write_text(json.dumps(state, indent=1))
-            tmp.replace(state_path)
+            atomic_write_text(state_path, json.dumps(state, indent=1))
 
         def progress(spent_before: float, seg_start: float):
             def beat():
