@@ -4,13 +4,16 @@ own policies (SmolVLA, ACT, Diffusion Policy)?
     hiervla-study [--suite libero_object] [--task-ids 0 1 2 3 4] [--policies hiervla smolvla act diffusion]
                   [--train-minutes 40] [--eval-episodes 10] [--image-size 128] [--demos-per-task 40]
                   [--workdir DIR] [--steps demos train eval report] [--quick]
+    hiervla-study --steps probe --policies act [--probe-lrs 1e-4 1e-3] [--probe-steps 400] --workdir DIR
 
 Steps (default all, in order): `demos` (scripted-expert demonstrations from init states >= 10), `train`
 (each policy from random initialisation for the same wall-clock budget), `eval` (`lerobot-eval` on init
 states 0..E-1, task by task), `report` (results.json, tables, plots). Every step skips what is done: rerun
-the same command after an interruption and the study continues where it stopped.
+the same command after an interruption and the study continues where it stopped. `probe` runs only when
+asked: a short run per learning rate on the training data, scored by its held-out loss (`<workdir>/probe.json`),
+to choose the `--policy-flag` learning rates before training.
 
-Python API: `run_study(settings: Settings, workdir, steps=STEPS, results_dir=None) -> dict`.
+Python API: `run_study(settings: Settings, workdir, steps=DEFAULT_STEPS, results_dir=None) -> dict`.
 """
 
 from __future__ import annotations
@@ -21,8 +24,10 @@ import sys
 import time
 from pathlib import Path
 
+from lerobot_hiervla.atomic_io import atomic_write_text
 from lerobot_hiervla.study.protocol import (
-    FROZEN_FOR_DATA, FROZEN_FOR_EVAL, FROZEN_FOR_MODELS, KNOWN_POLICIES, STEPS, Layout, Settings, parse_policy_flags,
+    DEFAULT_STEPS, FROZEN_FOR_DATA, FROZEN_FOR_EVAL, FROZEN_FOR_MODELS, KNOWN_POLICIES, STEPS, Layout, Settings,
+    parse_policy_flags,
     quick_settings, user_policy_flags,
 )
 
@@ -51,16 +56,15 @@ def check_and_store_settings(s: Settings, layout: Layout) -> None:
                     f"--policy-flag for {q}: {now or 'none'} conflicts with {before or 'none'} used to train it in "
                     f"{layout.root}; give the same --policy-flag options on every rerun (or use another --workdir)")
     layout.root.mkdir(parents=True, exist_ok=True)
-    tmp = layout.settings.with_suffix(".tmp")
-    tmp.write_text(json.dumps(s.to_json(), indent=1))
-    tmp.replace(layout.settings)
+    atomic_write_text(layout.settings, json.dumps(s.to_json(), indent=1))
 
 
-def run_study(settings: Settings, workdir, steps=STEPS, results_dir=None, say=print) -> dict:
+def run_study(settings: Settings, workdir, steps=DEFAULT_STEPS, results_dir=None, say=print) -> dict:
     from lerobot_hiervla.libero.offline import ensure_libero_config
     from lerobot_hiervla.study.data import make_demos, make_vlm
     from lerobot_hiervla.study.evaluate import Evaluator
     from lerobot_hiervla.study.ledger import Ledger
+    from lerobot_hiervla.study.probe import Prober
     from lerobot_hiervla.study.report import write_report
     from lerobot_hiervla.study.train import Trainer
 
@@ -85,6 +89,9 @@ def run_study(settings: Settings, workdir, steps=STEPS, results_dir=None, say=pr
         say(f"== {step}")
         if step == "demos":
             out["demos"] = make_demos(settings, layout, ledger, say)
+        elif step == "probe":
+            make_vlm(settings, layout, say)
+            out["probe"] = Prober(settings, layout, ledger, say).run_all()
         elif step == "train":
             make_vlm(settings, layout, say)
             trainer = Trainer(settings, layout, ledger, say)
@@ -114,7 +121,12 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--batch-size", type=int, default=d.batch_size)
     p.add_argument("--workdir", default="outputs/hiervla_study")
     p.add_argument("--results-dir", default="docs/study", help="where results.json, README.md and plots go")
-    p.add_argument("--steps", nargs="+", default=list(STEPS), choices=STEPS)
+    p.add_argument("--steps", nargs="+", default=list(DEFAULT_STEPS), choices=STEPS,
+                   help=f"default: {' '.join(DEFAULT_STEPS)}; they run in the order {' '.join(STEPS)}")
+    p.add_argument("--probe-lrs", type=float, nargs="+", default=d.probe_lrs, metavar="LR",
+                   help="--steps probe: learning rates to try per policy; its LeRobot default is always added")
+    p.add_argument("--probe-steps", type=int, default=d.probe_steps,
+                   help="--steps probe: training steps per learning rate (40 with --quick)")
     p.add_argument("--no-nas-sweep", dest="nas_sweep", action="store_false",
                    help="skip the n_action_steps sweep (1, 2, 3, 5, 10) of the final HierVLA")
     p.add_argument("--nas-sweep", dest="nas_sweep", action="store_true", help="run it with --quick too")

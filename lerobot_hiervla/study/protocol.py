@@ -27,7 +27,8 @@ ABLATIONS = {
 }
 KNOWN_POLICIES = POLICIES + tuple(ABLATIONS)
 NAS_SWEEP = (1, 2, 3, 5, 10)  # Table II: executed low-level steps per chunk (chunk size 10)
-STEPS = ("demos", "train", "eval", "report")
+STEPS = ("demos", "probe", "train", "eval", "report")  # the order they run in
+DEFAULT_STEPS = ("demos", "train", "eval", "report")  # `probe` (learning rates on the training data) on request
 HIERVLA_STAGE1_SHARE = 1 / 3  # of a HierVLA run's wall-clock budget; stage 2 gets what is left
 
 # Settings that define data or trained models: a rerun in the same workdir must not change them.
@@ -61,6 +62,9 @@ class Settings:
     # study's own (so they win); flags given for "hiervla" apply to its ablations too. For settings chosen on the
     # training data (a learning-rate probe); the report lists them.
     policy_flags: dict[str, list[str]] = field(default_factory=dict)
+    # `--steps probe`: learning rates tried per policy (its LeRobot default is always added), steps per try.
+    probe_lrs: list[float] = field(default_factory=lambda: [1e-4, 3e-4, 1e-3])
+    probe_steps: int = 400
     quick: bool = False
 
     def to_json(self) -> dict:
@@ -75,7 +79,7 @@ def quick_settings(s: Settings, explicit: set[str]) -> Settings:
     # Episodes are cut at 100 steps: a quick run checks the plumbing (its policies train for minutes and do
     # not succeed), and 280-step libero_object episodes cost ~10 min each on a busy 2-core CPU.
     quick = dict(task_ids=s.task_ids[:1], demos_per_task=3, train_minutes=3.0, eval_episodes=2,
-                 n_checkpoints=2, curve=False, nas_sweep=False, episode_length=100)
+                 n_checkpoints=2, curve=False, nas_sweep=False, episode_length=100, probe_steps=40)
     for k, v in quick.items():
         if k not in explicit:
             setattr(s, k, v)

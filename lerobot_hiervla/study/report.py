@@ -15,6 +15,7 @@ from pathlib import Path
 from lerobot_hiervla.study.data import demos_command, recorded_episodes
 from lerobot_hiervla.study.evaluate import STATS_FILE, eval_info, task_success
 from lerobot_hiervla.study.ledger import Ledger
+from lerobot_hiervla.study.probe import PROBE_FILE
 from lerobot_hiervla.study.protocol import (
     ABLATIONS, CHANGES, EVAL_OVERRIDES, NAS_SWEEP, Layout, Settings, base_policy, training_episodes,
 )
@@ -150,6 +151,9 @@ def collect(s: Settings, layout: Layout, ledger: Ledger) -> dict:
                                "per_task": {t: v["success_rate"] for t, v in r["per_task"].items()}}
         else:
             res["not_run"].append(f"hiervla skill_prefetch_steps={k}: not evaluated")
+    probe = layout.root / PROBE_FILE
+    if probe.is_file():
+        res["lr_probe"] = json.loads(probe.read_text())
     if not res["learning_curves"]:
         why = "off in these settings (--quick or --no-curve)" if not s.curve else "no intermediate checkpoints evaluated"
         res["not_run"].append(f"learning curves: {why}")
@@ -170,6 +174,21 @@ def write_report(s: Settings, layout: Layout, ledger: Ledger, results_dir: Path)
     (results_dir / "results.json").write_text(json.dumps(res, indent=1))
     (results_dir / "README.md").write_text(markdown(res, s, layout))
     return res
+
+
+def probe_table(probe: dict) -> list[str]:
+    held = "held-out" if probe["held_out"] else "training (the probe saw some frames twice)"
+    lines = ["", "## Learning-rate probe (training data only)", "",
+             f"{probe['steps']} steps per learning rate, batch {probe['batch_size']}, on the {probe['train_frames']} "
+             f"training frames; score: {probe['score']} ({held} loss; lower is better, comparable within a policy "
+             "only).", "", "| policy | lr | score | final loss | wall s |", "|---|---:|---:|---:|---:|"]
+    for policy, runs in probe["runs"].items():
+        for lr, r in sorted(runs.items(), key=lambda kv: float(kv[0])):
+            sc = "diverged" if r["diverged"] else r["loss_last_quarter"]
+            best = " (lowest)" if probe.get("best", {}).get(policy) == lr else ""
+            final = "–" if r["final_loss"] is None else r["final_loss"]
+            lines.append(f"| {policy} | {lr}{best} | {sc} | {final} | {r['wall_s']:.0f} |")
+    return lines
 
 
 def pct(x) -> str:
@@ -218,6 +237,8 @@ def markdown(res: dict, s: Settings, layout: Layout) -> str:
                   f"| 0 | {pct(plain['success_rate'])} | {plain['episodes']} | {plain['vlm_calls_per_episode'] or '–'} |",
                   f"| {r['skill_prefetch_steps']} | {pct(r['success_rate'])} | {r['episodes']} | "
                   f"{r['vlm_calls_per_episode'] or '–'} |"]
+    if res.get("lr_probe"):
+        lines += probe_table(res["lr_probe"])
     figs = res.get("figures", {})
     for key, title in (("success", "Success per policy and task"), ("curve", "Learning curve"),
                        ("contact_sheet", "HierVLA: a successful (top) and a failed (bottom) episode")):
