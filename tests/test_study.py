@@ -438,7 +438,7 @@ def test_policy_flags_reach_their_policy_and_cannot_change_once_trained(tmp_path
     check_and_store_settings(same_plus_act, layout)  # ACT and HierVLA are not trained yet: their flags may change
 
 
-def test_the_learning_rate_probe_adds_the_default_scores_the_held_out_loss_and_resumes(tmp_path, monkeypatch):
+def test_the_learning_rate_probe_adds_the_default_scores_late_losses_and_resumes(tmp_path, monkeypatch):
     """The probe through a fake `lerobot-train` whose logged loss depends on the learning rate."""
     import math
 
@@ -483,7 +483,7 @@ def test_the_learning_rate_probe_adds_the_default_scores_the_held_out_loss_and_r
     assert runs["1e-3"]["diverged"] and runs["1e-3"]["loss_last_quarter"] is None
     expected = sum(losses(1e-4, 40)[-10:]) / 10
     assert runs["1e-4"]["loss_last_quarter"] == pytest.approx(expected, abs=2e-3) and runs["1e-4"]["logged"] == 40
-    assert out["best"] == {"act": "1e-4"} and out["held_out"]  # 400 x 16 samples < 10,000 training frames
+    assert out["best"] == {"act": "1e-4"} and out["frames_unseen"]  # 400 x 16 samples < 10,000 training frames
     assert out["suggested_flags"] == ["act=--policy.optimizer_lr=1e-4", "act=--policy.optimizer_lr_backbone=1e-4"]
     assert json.loads((layout.root / "probe.json").read_text()) == out
     table = "\n".join(probe_table(out))
@@ -494,7 +494,7 @@ def test_the_learning_rate_probe_adds_the_default_scores_the_held_out_loss_and_r
     assert calls == []  # a rerun trains nothing again
     settings.probe_steps = 800  # another step count is another probe; 800 x 16 > 10,000 frames
     again = probe_mod.Prober(settings, layout, ledger, said.append).run_all()
-    assert len(calls) == 3 and not again["held_out"] and any("not held-out" in m for m in said)
+    assert len(calls) == 3 and not again["frames_unseen"] and any("memorisation" in m for m in said)
     assert len(ledger.records(kind="probe")) == 6
 
     with pytest.raises(ValueError, match=r"no learning-rate probe for \['hiervla'\]"):

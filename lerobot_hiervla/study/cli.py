@@ -10,7 +10,7 @@ Steps (default all, in order): `demos` (scripted-expert demonstrations from init
 (each policy from random initialisation for the same wall-clock budget), `eval` (`lerobot-eval` on init
 states 0..E-1, task by task), `report` (results.json, tables, plots). Every step skips what is done: rerun
 the same command after an interruption and the study continues where it stopped. `probe` runs only when
-asked: a short run per learning rate on the training data, scored by its held-out loss (`<workdir>/probe.json`),
+asked: a short run per learning rate on the training data, scored by its late training loss (`<workdir>/probe.json`),
 to choose the `--policy-flag` learning rates before training.
 
 Python API: `run_study(settings: Settings, workdir, steps=DEFAULT_STEPS, results_dir=None) -> dict`.

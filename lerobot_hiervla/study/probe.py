@@ -2,9 +2,10 @@
 
 For every policy and learning rate, `lerobot-train` runs a fixed number of steps with the study's flags and
 the policy's own LR schedule; the score is the mean logged training loss over the last quarter of those
-steps. While steps x batch stays below one pass over the training frames, every batch is new when its loss is
-logged, so that loss is a held-out loss; `probe.json` says when it is not. The evaluation init states play no
-part. Each policy's default learning rate is always among the candidates, so the probe can only keep or beat
+steps. While steps x batch stays below one pass over the training frames, a batch's frames are mostly new to
+the run when its loss is logged (`frames_unseen` in `probe.json`); their episodes are not, since neighbouring
+frames were trained on, so the score measures the fit to the training episodes, not generalisation to new ones.
+The evaluation init states play no part. Each policy's default learning rate is always among the candidates, so the probe can only keep or beat
 the default. Scores compare the learning rates of one policy, never two policies (their losses differ).
 
 HierVLA trains in two stages from one command; its learning rates (`--policy.skill_stage_lr`,
@@ -93,7 +94,7 @@ class Prober:
         path = self.L.root / PROBE_FILE
         out = json.loads(path.read_text()) if path.is_file() else {}
         out.update(steps=self.s.probe_steps, batch_size=self.s.batch_size, train_frames=frames,
-                   held_out=samples < frames, score="mean logged training loss over the last quarter of the steps")
+                   frames_unseen=samples < frames, score="mean logged training loss over the last quarter of the steps")
         runs = out.setdefault("runs", {})
         for policy in self.s.policies:
             for lr in candidates(policy, self.s.probe_lrs):
@@ -107,9 +108,9 @@ class Prober:
                 out["best"][policy] = min(scored, key=scored.get)
         out["suggested_flags"] = [f"{p}={f}" for p, lr in out["best"].items() for f in lr_flags(p, float(lr))]
         atomic_write_text(path, json.dumps(out, indent=1))
-        if not out["held_out"]:
-            self.say(f"[probe] {samples} samples >= {frames} training frames: later batches repeat frames, so the "
-                     "scores are training losses, not held-out ones")
+        if not out["frames_unseen"]:
+            self.say(f"[probe] {samples} samples >= {frames} training frames: later batches repeat frames that "
+                     "were trained on, so the scores also measure memorisation")
         for p, lr in out["best"].items():
             self.say(f"[probe] {p}: lowest loss at lr {lr}; train with "
                      + " ".join(f"--policy-flag {p}={f}" for f in lr_flags(p, float(lr))))

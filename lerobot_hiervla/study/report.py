@@ -177,10 +177,11 @@ def write_report(s: Settings, layout: Layout, ledger: Ledger, results_dir: Path)
 
 
 def probe_table(probe: dict) -> list[str]:
-    held = "held-out" if probe["held_out"] else "training (the probe saw some frames twice)"
+    held = ("frames new to the run, from its training episodes" if probe["frames_unseen"]
+            else "frames partly trained on already: more samples than training frames")
     lines = ["", "## Learning-rate probe (training data only)", "",
              f"{probe['steps']} steps per learning rate, batch {probe['batch_size']}, on the {probe['train_frames']} "
-             f"training frames; score: {probe['score']} ({held} loss; lower is better, comparable within a policy "
+             f"training frames; score: {probe['score']} (a loss on {held}; lower is better, comparable within a policy "
              "only).", "", "| policy | lr | score | final loss | wall s |", "|---|---:|---:|---:|---:|"]
     for policy, runs in probe["runs"].items():
         for lr, r in sorted(runs.items(), key=lambda kv: float(kv[0])):
