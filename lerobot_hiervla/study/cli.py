@@ -27,8 +27,7 @@ from pathlib import Path
 from lerobot_hiervla.atomic_io import atomic_write_text
 from lerobot_hiervla.study.protocol import (
     DEFAULT_STEPS, FROZEN_FOR_DATA, FROZEN_FOR_EVAL, FROZEN_FOR_MODELS, KNOWN_POLICIES, STEPS, Layout, Settings,
-    parse_policy_flags,
-    quick_settings, user_policy_flags,
+    parse_policy_flags, quick_settings, user_policy_flags,
 )
 
 

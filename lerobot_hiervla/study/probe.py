@@ -22,8 +22,8 @@ from pathlib import Path
 
 from lerobot_hiervla.atomic_io import atomic_write_text
 from lerobot_hiervla.study.ledger import Ledger, run_logged, tail
-from lerobot_hiervla.study.protocol import Layout, Settings, base_policy, bin_path, subprocess_env, train_flags
-from lerobot_hiervla.study.train import Trainer, last_segment
+from lerobot_hiervla.study.protocol import Layout, Settings, base_policy, subprocess_env, train_flags
+from lerobot_hiervla.study.train import last_segment, lerobot_train_command
 
 # The config fields that set a policy's learning rate (ACT's backbone has its own, set to the same value).
 LR_FIELDS = {"smolvla": ("optimizer_lr",), "act": ("optimizer_lr", "optimizer_lr_backbone"),
@@ -128,10 +128,9 @@ class Prober:
                 return done
         out_dir = run_dir / "train"
         shutil.rmtree(out_dir, ignore_errors=True)  # a cut probe starts again: it is short, and has no checkpoint
-        cmd = [bin_path("lerobot-train"), *train_flags(policy, self.s, self.L), *lr_flags(policy, lr),
-               *Trainer(self.s, self.L, self.ledger, self.say).dataset_flags(), f"--batch_size={self.s.batch_size}",
-               "--num_workers=1", "--wandb.enable=false", f"--seed={self.s.seed}", f"--steps={self.s.probe_steps}",
-               f"--log_freq={LOG_FREQ}", "--save_checkpoint=false", f"--output_dir={out_dir}"]
+        cmd = [*lerobot_train_command(self.s, self.L, [*train_flags(policy, self.s, self.L), *lr_flags(policy, lr)],
+                                      out_dir),
+               f"--steps={self.s.probe_steps}", f"--log_freq={LOG_FREQ}", "--save_checkpoint=false"]
         log = run_dir / "train.log"
         self.say(f"[probe] {policy} lr {lr_label(lr)}: {self.s.probe_steps} steps")
         rec = run_logged(cmd, log, subprocess_env(), self.ledger, {"run": name, "kind": "probe"}, heartbeat)

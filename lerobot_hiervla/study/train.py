@@ -169,18 +169,21 @@ def plan_steps(budget_s: float, calib_wall_s: float, step_now: int, per_step_s: 
     return step_now + max(0, int(left / per_step_s * SAFETY)), startup
 
 
+def lerobot_train_command(settings: Settings, layout: Layout, flags: list[str], output_dir: Path) -> list[str]:
+    """`lerobot-train` with a policy's `flags` on the study's training episodes (every run and probe alike)."""
+    data = [f"--dataset.repo_id={REPO_ID}", f"--dataset.root={layout.data}"]
+    eps = training_episodes(layout, settings)
+    if eps is not None:
+        data.append(f"--dataset.episodes=[{','.join(map(str, eps))}]")
+    return [bin_path("lerobot-train"), *flags, *data, f"--batch_size={settings.batch_size}", "--num_workers=1",
+            "--wandb.enable=false", f"--seed={settings.seed}", f"--output_dir={output_dir}"]
+
+
 class Trainer:
     def __init__(self, settings: Settings, layout: Layout, ledger: Ledger, say=print):
         self.s, self.L, self.ledger, self.say = settings, layout, ledger, say
 
     # ------------------------------------------------------------------------------------------- one run
-    def dataset_flags(self) -> list[str]:
-        flags = [f"--dataset.repo_id={REPO_ID}", f"--dataset.root={self.L.data}"]
-        eps = training_episodes(self.L, self.s)
-        if eps is not None:
-            flags.append(f"--dataset.episodes=[{','.join(map(str, eps))}]")
-        return flags
-
     def run(self, name: str, flags: list[str], budget_s: float) -> dict:
         """Train run `name` (a folder under runs/) within `budget_s` wall seconds; returns its state."""
         run_dir = self.L.run(name)
@@ -224,8 +227,7 @@ class Trainer:
                                    + tail(log))
             return rec
 
-        base = [bin_path("lerobot-train"), *flags, *self.dataset_flags(), f"--batch_size={self.s.batch_size}",
-                "--num_workers=1", "--wandb.enable=false", f"--seed={self.s.seed}", f"--output_dir={out}"]
+        base = lerobot_train_command(self.s, self.L, flags, out)
         restarts = 0
         while True:
             last = last_checkpoint(out)
