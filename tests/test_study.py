@@ -371,6 +371,26 @@ def test_settings_that_made_data_cannot_change(tmp_path):
     check_and_store_settings(Settings(image_size=64, train_minutes=5, policies=["act"]), layout)
 
 
+def test_the_validation_split_is_held_out_of_training_and_of_the_reported_train_states(tmp_path):
+    from lerobot_hiervla.study.data import training_records
+    from lerobot_hiervla.study.probe import train_frames
+    from lerobot_hiervla.study.protocol import Layout, Settings, training_episodes
+
+    layout = Layout(tmp_path)
+    (layout.data / "meta").mkdir(parents=True)
+    # Two tasks recorded interleaved, as `hiervla-demos --workers 2` leaves them: index order is not task order.
+    eps = [dict(episode_index=i, task_id=i % 2, init_state_index=10 + i // 2, length=100 + i) for i in range(6)]
+    (layout.data / "meta" / "hiervla_demos.json").write_text(json.dumps({"episodes": eps}))
+    held_out = Settings(task_ids=[0, 1], val_episodes=1)
+    # Each task keeps all but its last episode: task 0 has 0, 2, 4 -> 0, 2; task 1 has 1, 3, 5 -> 1, 3.
+    assert training_episodes(layout, held_out) == [0, 1, 2, 3]
+    assert [e["episode_index"] for e in training_records(layout, held_out)] == [0, 1, 2, 3]
+    assert train_frames(layout, held_out) == 100 + 101 + 102 + 103
+    everything = Settings(task_ids=[0, 1], val_episodes=0)
+    assert training_episodes(layout, everything) is None
+    assert train_frames(layout, everything) == sum(100 + i for i in range(6))
+
+
 def test_a_checkpoint_cut_short_by_a_kill_is_not_resumed_from(tmp_path):
     from lerobot_hiervla.study.train import checkpoints, last_checkpoint, prune_optimizer_states
 

@@ -6,7 +6,9 @@ import json
 import signal
 
 from lerobot_hiervla.study.ledger import Ledger, run_logged, tail
-from lerobot_hiervla.study.protocol import REPO_ID, SMALL_VLM, Layout, Settings, bin_path, subprocess_env
+from lerobot_hiervla.study.protocol import (
+    REPO_ID, SMALL_VLM, Layout, Settings, bin_path, subprocess_env, training_episodes,
+)
 
 
 def demos_command(s: Settings, layout: Layout) -> list[str]:
@@ -19,6 +21,13 @@ def demos_command(s: Settings, layout: Layout) -> list[str]:
 def recorded_episodes(layout: Layout) -> list[dict]:
     meta = layout.data / "meta" / "hiervla_demos.json"
     return json.loads(meta.read_text())["episodes"] if meta.is_file() else []
+
+
+def training_records(layout: Layout, settings: Settings) -> list[dict]:
+    """The recorded episodes (`hiervla_demos.json` entries) that `lerobot-train` sees: the validation split held out."""
+    eps = recorded_episodes(layout)
+    keep = set(training_episodes(layout, settings) or []) if eps and settings.val_episodes > 0 else None
+    return [e for e in eps if keep is None or e["episode_index"] in keep]
 
 
 def make_demos(s: Settings, layout: Layout, ledger: Ledger, say=print) -> dict:

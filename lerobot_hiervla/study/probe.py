@@ -70,11 +70,9 @@ def score(losses: list[float]) -> dict:
 
 
 def train_frames(layout: Layout, settings: Settings) -> int:
-    from lerobot_hiervla.study.data import recorded_episodes
-    from lerobot_hiervla.study.protocol import training_episodes
+    from lerobot_hiervla.study.data import training_records
 
-    keep = training_episodes(layout, settings)
-    return sum(e["length"] for e in recorded_episodes(layout) if keep is None or e["episode_index"] in keep)
+    return sum(e["length"] for e in training_records(layout, settings))
 
 
 class Prober:

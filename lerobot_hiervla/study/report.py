@@ -12,12 +12,12 @@ import platform
 import shlex
 from pathlib import Path
 
-from lerobot_hiervla.study.data import demos_command, recorded_episodes
+from lerobot_hiervla.study.data import demos_command, training_records
 from lerobot_hiervla.study.evaluate import STATS_FILE, eval_info, task_success
 from lerobot_hiervla.study.ledger import Ledger
 from lerobot_hiervla.study.probe import PROBE_FILE
 from lerobot_hiervla.study.protocol import (
-    ABLATIONS, CHANGES, EVAL_OVERRIDES, NAS_SWEEP, Layout, Settings, base_policy, training_episodes,
+    ABLATIONS, CHANGES, EVAL_OVERRIDES, NAS_SWEEP, Layout, Settings, base_policy,
 )
 from lerobot_hiervla.study.train import training_summary
 
@@ -98,11 +98,9 @@ def curve(layout: Layout, policy: str, task_ids, final: dict) -> list[dict]:
 
 
 def collect(s: Settings, layout: Layout, ledger: Ledger) -> dict:
-    eps = recorded_episodes(layout)
-    keep = training_episodes(layout, s) if eps else None
     train_states = {}
-    for e in eps:
-        if e["task_id"] in s.task_ids and (keep is None or e["episode_index"] in keep):
+    for e in training_records(layout, s):
+        if e["task_id"] in s.task_ids:
             train_states.setdefault(str(e["task_id"]), []).append(e["init_state_index"])
     res = {"suite": s.suite, "task_ids": s.task_ids, "image_size": s.image_size, "settings": s.to_json(),
            "train_init_states": {t: sorted(v) for t, v in train_states.items()},
