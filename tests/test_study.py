@@ -371,7 +371,7 @@ def test_settings_that_made_data_cannot_change(tmp_path):
     check_and_store_settings(Settings(image_size=64, train_minutes=5, policies=["act"]), layout)
 
 
-def test_the_validation_split_is_held_out_of_training_and_of_the_reported_train_states(tmp_path):
+def test_the_validation_split_is_held_out_of_the_training_records_and_frames(tmp_path):
     from lerobot_hiervla.study.data import training_records
     from lerobot_hiervla.study.probe import train_frames
     from lerobot_hiervla.study.protocol import Layout, Settings, training_episodes

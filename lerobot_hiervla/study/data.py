@@ -26,7 +26,7 @@ def recorded_episodes(layout: Layout) -> list[dict]:
 def training_records(layout: Layout, settings: Settings) -> list[dict]:
     """The recorded episodes (`hiervla_demos.json` entries) that `lerobot-train` sees: the validation split held out."""
     eps = recorded_episodes(layout)
-    keep = set(training_episodes(layout, settings) or []) if eps and settings.val_episodes > 0 else None
+    keep = training_episodes(layout, settings) if eps else None  # None: every episode trains
     return [e for e in eps if keep is None or e["episode_index"] in keep]
 
 
