@@ -341,6 +341,25 @@ def test_training_a_cut_lost_after_its_last_checkpoint_is_given_back(tmp_path):
     assert trainer._cut_tail("r", state, times, 268)[0] == 0.0  # under a step's time: nothing to give back
 
 
+def test_a_plan_that_would_overrun_the_budget_is_shortened_before_its_segment_resumes(tmp_path):
+    from lerobot_hiervla.study.ledger import Ledger
+    from lerobot_hiervla.study.protocol import Layout, Settings
+    from lerobot_hiervla.study.train import Trainer
+
+    trainer = Trainer(Settings(), Layout(tmp_path / "wd"), Ledger(tmp_path / "ledger.jsonl"), say=lambda msg: None)
+    state, saved = {"target_steps": 1000, "per_step_s": 0.4, "measured_step_s": 0.5, "startup_s": 20.0}, []
+    # 250 s left - 20 s start-up = 230 s at the measured 0.5 s/step (not the calibration's 0.4): 437 steps
+    assert trainer._fit_plan_at_resume("r", state, 500, 250.0, lambda: saved.append(dict(state))) == 937
+    assert state["target_steps"] == 937 and saved[-1]["resume_fits"] == [{"at_step": 500, "from": 1000, "to": 937}]
+    # a plan that fits is kept, even one that ends early (lengthening it is the in-segment correction's call)
+    assert trainer._fit_plan_at_resume("r", state, 500, 600.0, lambda: saved.append(0)) == 937 and len(saved) == 1
+    state = {"target_steps": 1000, "per_step_s": 0.5, "startup_s": 20.0}  # calibrated, not measured since
+    assert trainer._fit_plan_at_resume("r", state, 500, 250.0, lambda: None) == 500 + int(230 / 0.5 * 0.95)
+    state = {"target_steps": 1000, "per_step_s": 0.5, "startup_s": 20.0}
+    assert trainer._fit_plan_at_resume("r", state, 500, 20.2, lambda: None) == 1000  # no step fits: the deadline's
+    assert "resume_fits" not in state
+
+
 def test_quick_defaults_yield_to_given_flags():
     from lerobot_hiervla.study.cli import settings_from_args
 

@@ -10,7 +10,9 @@ segment whose next regular checkpoint is beyond its first half saves every quart
 too is measured and corrected (those extra checkpoints are deleted once a newer one exists). A deadline
 stops the trainer when the budget is spent, keeping the last checkpoint; the training it cut after that
 checkpoint is in no model, so that time is given back once (`refund_s` in the state) and the run resumes
-from the checkpoint with the steps that fit. A rerun resumes with
+from the checkpoint with the steps that fit. Before any segment resumes, a plan that would overrun the budget at
+the pace measured so far is shortened to fit (free then: the segment pays its start-up either way; left alone,
+the deadline would cut the overrun after the last checkpoint). A rerun resumes with
 `--resume=true --config_path=<run>/train/checkpoints/last/...`.
 
 `<run>/state.json` holds the plan (target steps, save frequency, measured step time) and, once finished,
@@ -157,6 +159,14 @@ def checkpoint_pace(ckpt_times: dict) -> float | None:
     return (pts[-1][1] - pts[-2][1]) / (pts[-1][0] - pts[-2][0])
 
 
+def fitted_target(step_now: int, train_s: float, per_step_s: float | None) -> int | None:
+    """The last step that `train_s` seconds of training at `per_step_s` reach from `step_now`, planned with the
+    `SAFETY` margin; None without a pace to plan with."""
+    if not per_step_s or per_step_s <= 0:
+        return None
+    return step_now + max(0, int(train_s / per_step_s * SAFETY))
+
+
 def plan_steps(budget_s: float, calib_wall_s: float, step_now: int, per_step_s: float,
                one_off_s: float = 0.0) -> tuple[int, float]:
     """(target steps, start-up seconds) for the rest of a run's budget after its calibration segment.
@@ -166,7 +176,7 @@ def plan_steps(budget_s: float, calib_wall_s: float, step_now: int, per_step_s: 
     """
     startup = max(0.0, calib_wall_s - step_now * per_step_s - one_off_s)
     left = budget_s - calib_wall_s - startup
-    return step_now + max(0, int(left / per_step_s * SAFETY)), startup
+    return fitted_target(step_now, left, per_step_s), startup
 
 
 def lerobot_train_command(settings: Settings, layout: Layout, flags: list[str], output_dir: Path) -> list[str]:
@@ -272,6 +282,8 @@ class Trainer:
                          f"--log_freq={LOG_FREQ if fixed else 1}"], "train" if fixed else "calibrate",
                         None if fixed else deadline + 120)  # calibration may overrun a tiny budget
                 continue
+            if not fixed:
+                target = self._fit_plan_at_resume(name, state, step_now, remaining, save_state)
             self.say(f"[train] {name}: resume at step {step_now}/{target} ({remaining:.0f}s of budget left)")
             check = None if fixed or replans(state) >= MAX_REPLANS else self._replan_check(
                 name, out, state, save_state, budget_now, step_now, time.time())
@@ -296,6 +308,22 @@ class Trainer:
         self.say(f"[train] {name}: finished by {reason}: {state['steps_reached']} steps in {state['wall_s']:.0f}s")
         return state
 
+    def _fit_plan_at_resume(self, name, state, step_now, remaining_s, save_state) -> int:
+        """The target steps for a segment about to resume at `step_now` with `remaining_s` of budget: a plan
+        that the pace measured so far says would overrun the budget is shortened to fit, before the segment
+        starts. The correction costs nothing here (the segment pays its start-up either way), while left alone
+        the deadline would cut the overrun and lose every step after the last checkpoint. A plan that fits
+        is kept: a longer one is the in-segment correction's call, which weighs it against a restart."""
+        target, pace = state["target_steps"], state.get("measured_step_s") or state.get("per_step_s")
+        fit = fitted_target(step_now, remaining_s - state.get("startup_s", 0.0), pace)
+        if fit is not None and step_now < fit < target:  # (a budget too short for even one step: the deadline's)
+            state.setdefault("resume_fits", []).append({"at_step": step_now, "from": target, "to": fit})
+            state["target_steps"] = fit
+            save_state()
+            self.say(f"[train] {name}: at {pace:.3f}s/step the plan overruns the budget left: {target} -> {fit} steps")
+            target = fit
+        return target
+
     def _replan_check(self, name, out, state, save_state, budget_s, first_step, seg_start):
         """A `stop_when` for a resumed segment: at each of its checkpoints the pace since the previous one
         (the first: since the segment started, less its start-up) gives the steps that fit the budget. If the
@@ -319,7 +347,7 @@ class Trainer:
             pace = max(1e-6, (now - seen[prev]) / (ckpt - prev))
             seen[ckpt] = now
             left = budget_s - self.ledger.wall_s(name) - (now - seg_start) - startup
-            target = ckpt + max(0, int(left / pace * SAFETY))
+            target = fitted_target(ckpt, left, pace)
             planned = state["target_steps"]
             state["measured_step_s"] = round(pace, 4)
             # A restart pays the start-up again: a correction worth less training than that is not made.
@@ -363,7 +391,7 @@ class Trainer:
             state["deadline_refunds"] = state.get("deadline_refunds", 0) + 1
             pace = checkpoint_pace(ckpt_times) or state.get("measured_step_s") or state["per_step_s"]
             left = budget_s + state["refund_s"] - self.ledger.wall_s(name) - state.get("startup_s", 0.0)
-            state.update(target_steps=step_now + max(0, int(left / pace * SAFETY)), cut_at_step=step_now)
+            state.update(target_steps=fitted_target(step_now, left, pace), cut_at_step=step_now)
             msg += f": {state['target_steps'] - step_now} more steps at {pace:.2f}s/step"
         save_state()
         self.say(msg)
