@@ -2,7 +2,6 @@
 eval image size, and behaviour (losses fall, the skill space orders futures, waypoints steer actions)."""
 
 import math
-import shutil
 
 import numpy as np
 import pytest

@@ -373,6 +373,18 @@ def test_quick_defaults_yield_to_given_flags():
         "libero_object", [0, 1, 2, 3, 4], 128, 40, 10)
 
 
+def test_demo_workers_reach_hiervla_demos_and_zero_is_refused(tmp_path):
+    from lerobot_hiervla.study.cli import main, settings_from_args
+    from lerobot_hiervla.study.data import demos_command
+    from lerobot_hiervla.study.protocol import Layout
+
+    for argv, workers in (([], "1"), (["--demo-workers", "2"], "2")):
+        cmd = demos_command(settings_from_args(argv)[0], Layout(tmp_path))
+        assert cmd[cmd.index("--workers") + 1] == workers
+    assert main(["--demo-workers", "0", "--workdir", str(tmp_path / "wd"), "--steps", "report"]) == 2
+    assert not (tmp_path / "wd").exists()  # refused before anything was written
+
+
 def test_settings_that_made_data_cannot_change(tmp_path):
     from lerobot_hiervla.study.cli import SettingsConflict, check_and_store_settings
     from lerobot_hiervla.study.protocol import Layout, Settings

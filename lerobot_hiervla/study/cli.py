@@ -70,8 +70,9 @@ def run_study(settings: Settings, workdir, steps=DEFAULT_STEPS, results_dir=None
     unknown = [p for p in settings.policies if p not in KNOWN_POLICIES]
     if unknown:
         raise ValueError(f"unknown policies {unknown}; known: {', '.join(KNOWN_POLICIES)}")
-    if settings.eval_workers < 1:
-        raise ValueError(f"--eval-workers={settings.eval_workers} must be >= 1")
+    for flag, n in (("--eval-workers", settings.eval_workers), ("--demo-workers", settings.demo_workers)):
+        if n < 1:
+            raise ValueError(f"{flag}={n} must be >= 1")
     if settings.eval_episodes > settings.init_state_offset:
         raise ValueError(f"--eval-episodes={settings.eval_episodes} would evaluate on init states the demos use "
                          f"(recording starts at init state {settings.init_state_offset})")
@@ -137,6 +138,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--eval-workers", type=int, default=d.eval_workers, metavar="N",
                    help="lerobot-eval processes at once, each on its own (policy, task) with cores/N torch threads "
                         "(default 1)")
+    p.add_argument("--demo-workers", type=int, default=d.demo_workers, metavar="N",
+                   help="simulator processes recording demonstrations at once (default 1; the episodes do not "
+                        "depend on it)")
     p.add_argument("--policy-flag", dest="policy_flag", action="append", default=[], metavar="POLICY=FLAG",
                    help="an extra lerobot-train flag for one policy, e.g. smolvla=--policy.optimizer_lr=1e-3 "
                         "(repeatable; HierVLA's apply to its ablations; use --policy.skill_stage_lr / "

@@ -15,7 +15,7 @@ def demos_command(s: Settings, layout: Layout) -> list[str]:
     return [bin_path("hiervla-demos"), "--suite", s.suite, "--task-ids", *map(str, s.task_ids),
             "--episodes-per-task", str(s.demos_per_task), "--init-state-offset", str(s.init_state_offset),
             "--image-size", str(s.image_size), "--repo-id", REPO_ID, "--out", str(layout.data),
-            "--seed", str(s.seed), "--workers", "1", "--no-progress"]
+            "--seed", str(s.seed), "--workers", str(s.demo_workers), "--no-progress"]
 
 
 def recorded_episodes(layout: Layout) -> list[dict]:

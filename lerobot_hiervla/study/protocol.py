@@ -57,6 +57,7 @@ class Settings:
     curve: bool = True  # evaluate intermediate checkpoints of HierVLA and the best peer
     prefetch_eval: int = 0  # K > 0: also evaluate the final HierVLA with --policy.skill_prefetch_steps=K
     eval_workers: int = 1  # lerobot-eval processes at once (one (policy, task) each; results do not depend on it)
+    demo_workers: int = 1  # hiervla-demos simulator processes (each episode is seeded by its init state, not its worker)
     seed: int = 0
     # Extra lerobot-train flags per policy, e.g. {"smolvla": ["--policy.optimizer_lr=1e-3"]}, appended after the
     # study's own (so they win); flags given for "hiervla" apply to its ablations too. For settings chosen on the
