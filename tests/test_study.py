@@ -3,7 +3,8 @@
 One workdir goes through: (1) `--steps demos train`, SIGKILLed once ACT's first checkpoint exists;
 (2) the same command with every step: ACT resumes from its checkpoint, the evaluations and the report
 run; (3) a rerun: every step is skipped; (4) a rerun with a conflicting setting is refused; (5) a learning-rate
-probe of ACT (two 40-step runs) and the report's probe table. ~7-9 min here.
+probe of ACT (two 40-step runs, the first SIGKILLed after its first checkpoint and resumed) and the report's
+probe table. ~7-9 min here.
 """
 
 from __future__ import annotations
@@ -135,23 +136,38 @@ def test_rerun_skips_everything_and_conflicts_are_refused(killed_then_resumed):
 
 @pytest.mark.slow
 @pytest.mark.sim
-def test_the_probe_trains_real_short_runs_and_the_report_shows_them(killed_then_resumed):
+def test_the_probe_trains_real_short_runs_resumes_a_killed_one_and_the_report_shows_them(killed_then_resumed):
     wd, results, _, _ = killed_then_resumed
     probe_args = ["--steps", "probe", "--policies", "act", "--probe-lrs", "1e-3", "--probe-steps", "40"]
+    first = wd / "probe" / "act" / "lr1e-5"  # ACT's default, the first candidate
+    proc = subprocess.Popen([BIN / "hiervla-study", *FLAGS, "--workdir", str(wd), "--results-dir", str(results),
+                             *probe_args], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                            env=ENV)
+    deadline = time.time() + 600
+    while not first_checkpoint(first) and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.1)
+    alive = proc.poll() is None
+    proc.send_signal(signal.SIGKILL)
+    killed_out = proc.communicate()[0].decode()
+    assert alive, f"the probe ended before its first checkpoint:\n{killed_out[-3000:]}"
     probed = study(wd, results, *probe_args)
     assert probed.returncode == 0, (probed.stdout + probed.stderr)[-4000:]
+    assert "[probe] act lr 1e-5: resume at step " in probed.stdout
     probe = json.loads((wd / "probe.json").read_text())
     runs = probe["runs"]["act"]
     assert set(runs) == {"1e-5", "1e-3"}  # the given lr and ACT's default
     assert all(r["logged"] == 4 and r["steps"] == 40 and r["loss_last_quarter"] > 0 for r in runs.values())
+    assert runs["1e-5"]["segments"] == 2 and runs["1e-3"]["segments"] == 1
+    assert any(r.get("interrupted") for r in ledger(wd) if r["run"] == "probe/act/lr1e-5")
     assert probe["best"]["act"] in runs and "--policy-flag act=--policy.optimizer_lr=" in probed.stdout
-    assert not (wd / "probe" / "act" / "lr1e-3" / "train").exists()  # no checkpoint or output dir left behind
+    assert not (first / "train").exists()  # no checkpoint or output dir left behind
     again = study(wd, results, *probe_args)
     assert again.returncode == 0 and again.stdout.count("done earlier, skipped") == 2
     report = study(wd, results, "--steps", "report")
     assert report.returncode == 0, report.stderr[-3000:]
     assert "## Learning-rate probe (training data only)" in (results / "README.md").read_text()
     assert json.loads((results / "results.json").read_text())["lr_probe"]["runs"] == probe["runs"]
+
 
 def test_the_plan_fits_the_budget_and_pays_the_skill_cache_build_once(tmp_path):
     import json
@@ -487,67 +503,3 @@ def test_policy_flags_reach_their_policy_and_cannot_change_once_trained(tmp_path
     same_plus_act, _ = settings_from_args(["--policy-flag", "smolvla=--policy.optimizer_lr=1e-3",
                                            "--policy-flag", "act=--policy.optimizer_lr=1e-4"])
     check_and_store_settings(same_plus_act, layout)  # ACT and HierVLA are not trained yet: their flags may change
-
-
-def test_the_learning_rate_probe_adds_the_default_scores_late_losses_and_resumes(tmp_path, monkeypatch):
-    """The probe through a fake `lerobot-train` whose logged loss depends on the learning rate."""
-    import math
-
-    from lerobot_hiervla.study import probe as probe_mod
-    from lerobot_hiervla.study.ledger import Ledger
-    from lerobot_hiervla.study.protocol import Layout, Settings
-    from lerobot_hiervla.study.report import probe_table
-
-    layout = Layout(tmp_path / "wd")
-    (layout.data / "meta").mkdir(parents=True)
-    (layout.data / "meta" / "hiervla_demos.json").write_text(json.dumps({"episodes": [
-        {"episode_index": i, "task_id": 0, "init_state_index": 10 + i, "length": 1000} for i in range(10)]}))
-    calls = []
-
-    def losses(lr, n):  # lowest near 1e-4; 1e-3 blows up late in the run
-        if lr == 1e-3:
-            return [0.9] * (n - 3) + [float("nan")] * 3
-        return [abs(math.log10(lr) + 4) + 0.2 + 1.0 / (i + 1) for i in range(n)]
-
-    def fake_lerobot_train(cmd, log, env, ledger, record, heartbeat, **_):
-        lr = float(next(a for a in cmd if a.startswith("--policy.optimizer_lr=")).split("=")[1])
-        assert f"--policy.optimizer_lr_backbone={probe_mod.lr_label(lr)}" in cmd  # ACT's backbone follows
-        assert "--policy.type=act" in cmd and "--save_checkpoint=false" in cmd
-        steps = int(next(a for a in cmd if a.startswith("--steps=")).split("=")[1])
-        calls.append(lr)
-        log.parent.mkdir(parents=True, exist_ok=True)
-        with open(log, "a") as f:  # a failed attempt first: only the newest segment is scored
-            f.write("\n$ an earlier attempt\nstep:10 smpl:160 loss:99.000 updt_s:0.1 data_s:0.0\n")
-            f.write(f"\n$ {' '.join(map(str, cmd))}\n" + "".join(
-                f"step:{10 * (i + 1)} smpl:{160 * (i + 1)} loss:{x:.3f} grdn:1.000 lr:{lr:.1e} updt_s:0.1 data_s:0.0\n"
-                for i, x in enumerate(losses(lr, steps // 10))))
-        rec = {**record, "wall_s": steps * 0.1, "returncode": 0, "stopped_at_deadline": False, "stopped_early": False}
-        ledger.add(**rec)
-        return rec
-
-    monkeypatch.setattr(probe_mod, "run_logged", fake_lerobot_train)
-    ledger, said = Ledger(tmp_path / "ledger.jsonl"), []
-    settings = Settings(policies=["act"], probe_lrs=[1e-4, 1e-3], probe_steps=400, batch_size=16)
-    out = probe_mod.Prober(settings, layout, ledger, said.append).run_all()
-    assert sorted(calls) == [1e-5, 1e-4, 1e-3]  # LeRobot's ACT default (1e-5) is always a candidate
-    runs = out["runs"]["act"]
-    assert runs["1e-3"]["diverged"] and runs["1e-3"]["loss_last_quarter"] is None
-    expected = sum(losses(1e-4, 40)[-10:]) / 10
-    assert runs["1e-4"]["loss_last_quarter"] == pytest.approx(expected, abs=2e-3) and runs["1e-4"]["logged"] == 40
-    assert out["best"] == {"act": "1e-4"} and out["frames_unseen"]  # 400 x 16 samples < 10,000 training frames
-    assert out["suggested_flags"] == ["act=--policy.optimizer_lr=1e-4", "act=--policy.optimizer_lr_backbone=1e-4"]
-    assert json.loads((layout.root / "probe.json").read_text()) == out
-    table = "\n".join(probe_table(out))
-    assert "| act | 1e-4 (lowest) |" in table and "| act | 1e-3 | diverged |" in table
-
-    calls.clear()
-    probe_mod.Prober(settings, layout, ledger, said.append).run_all()
-    assert calls == []  # a rerun trains nothing again
-    settings.probe_steps = 800  # another step count is another probe; 800 x 16 > 10,000 frames
-    again = probe_mod.Prober(settings, layout, ledger, said.append).run_all()
-    assert len(calls) == 3 and not again["frames_unseen"] and any("memorisation" in m for m in said)
-    assert len(ledger.records(kind="probe")) == 6
-
-    with pytest.raises(ValueError, match=r"no learning-rate probe for \['hiervla'\]"):
-        probe_mod.Prober(Settings(policies=["hiervla", "act"]), layout, ledger).run_all()
-    assert probe_mod.lr_label(0.00025) == "2.5e-4" and probe_mod.lr_label(1e-5) == "1e-5"

@@ -8,6 +8,12 @@ frames were trained on, so the score measures the fit to the training episodes, 
 The evaluation init states play no part. Each policy's default learning rate is always among the candidates, so the probe can only keep or beat
 the default. Scores compare the learning rates of one policy, never two policies (their losses differ).
 
+A probe run saves a checkpoint every quarter of its steps (only the newest is kept). A cut run resumes from
+it with `lerobot-train --resume=true`, whose data order continues sample-exactly, and its score joins the
+losses each segment logged up to where the next one resumed (`segments` in `plan.json`), so a cut run
+scores as if it had not been cut. A Diffusion Policy run is ~95 minutes on a 2-core CPU: without this, a
+run cut near its end would start again from zero.
+
 HierVLA trains in two stages from one command; its learning rates (`--policy.skill_stage_lr`,
 `--policy.control_stage_lr`) are not probed here.
 """
@@ -22,14 +28,15 @@ from pathlib import Path
 
 from lerobot_hiervla.atomic_io import atomic_write_text
 from lerobot_hiervla.study.ledger import Ledger, run_logged, tail
-from lerobot_hiervla.study.protocol import Layout, Settings, base_policy, subprocess_env, train_flags
-from lerobot_hiervla.study.train import last_segment, lerobot_train_command
+from lerobot_hiervla.study.protocol import Layout, Settings, base_policy, bin_path, subprocess_env, train_flags
+from lerobot_hiervla.study.train import checkpoints, last_checkpoint, lerobot_train_command, log_segments
 
 # The config fields that set a policy's learning rate (ACT's backbone has its own, set to the same value).
 LR_FIELDS = {"smolvla": ("optimizer_lr",), "act": ("optimizer_lr", "optimizer_lr_backbone"),
              "diffusion": ("optimizer_lr",)}
 LOG_FREQ = 10
 PROBE_FILE = "probe.json"
+PROBE_CHECKPOINTS = 4  # checkpoints per probe run: a cut run loses at most a quarter of its steps
 
 
 def default_lr(policy: str) -> float:
@@ -54,9 +61,22 @@ def lr_flags(policy: str, lr: float) -> list[str]:
     return [f"--policy.{f}={lr_label(lr)}" for f in LR_FIELDS[policy]]
 
 
-def logged_losses(log: Path) -> list[float]:
-    """The `loss:` values of the newest segment of `log` (one per --log_freq steps; nan/inf kept)."""
-    return [float(x) for x in re.findall(r"\bloss:(-?[\d.]+(?:e[-+]?\d+)?|nan|inf|-inf)\b", last_segment(log))]
+def segment_losses(text: str) -> list[float]:
+    """The `loss:` values a log segment printed, in order (one per --log_freq steps; nan/inf kept)."""
+    return [float(x) for x in re.findall(r"\bloss:(-?[\d.]+(?:e[-+]?\d+)?|nan|inf|-inf)\b", text)]
+
+
+def logged_losses(log: Path, segments: list[dict]) -> list[float]:
+    """The losses of one probe run at steps LOG_FREQ, 2 LOG_FREQ, ..., joined over the log segments it ran
+    in. `segments`: [{"log_index", "start_step"}, ...] in order; a segment counts up to the step the next one
+    resumed from (what it logged after its last checkpoint was trained again by the next). Earlier, unrelated
+    segments of the same log (a run restarted from zero) are not listed, so they do not count."""
+    texts = log_segments(log)
+    out: list[float] = []
+    for seg, nxt in zip(segments, [*segments[1:], None]):
+        losses = segment_losses(texts[seg["log_index"]]) if seg["log_index"] < len(texts) else []
+        out += losses if nxt is None else losses[:(nxt["start_step"] - seg["start_step"]) // LOG_FREQ]
+    return out
 
 
 def score(losses: list[float]) -> dict:
@@ -67,6 +87,22 @@ def score(losses: list[float]) -> dict:
     final = losses[-1] if losses and math.isfinite(losses[-1]) else None  # JSON has no nan
     return {"loss_last_quarter": None if diverged or not last else round(sum(last) / len(last), 4),
             "final_loss": final, "logged": len(losses), "diverged": diverged}
+
+
+def probe_save_freq(steps: int) -> int:
+    """A multiple of LOG_FREQ near steps / PROBE_CHECKPOINTS: a resumed segment then logs at the same steps
+    as an uncut run, so the joined losses line up."""
+    return max(1, steps // (PROBE_CHECKPOINTS * LOG_FREQ)) * LOG_FREQ
+
+
+def keep_newest_checkpoint(out: Path) -> int:
+    """Delete every complete checkpoint but the newest (a probe resumes from it and keeps no weights);
+    returns the newest step (0: none yet). Used as the heartbeat's progress, so it runs while training."""
+    done = checkpoints(out)
+    for step, model in done.items():
+        if step < max(done):
+            shutil.rmtree(model.parent, ignore_errors=True)
+    return max(done, default=0)
 
 
 def train_frames(layout: Layout, settings: Settings) -> int:
@@ -117,26 +153,47 @@ class Prober:
     def run_one(self, policy: str, lr: float) -> dict:
         name = f"probe/{policy}/lr{lr_label(lr)}"
         run_dir = self.L.root / name
-        result_path, heartbeat = run_dir / "result.json", run_dir / "segment.json"
+        result_path, heartbeat, plan_path = run_dir / "result.json", run_dir / "segment.json", run_dir / "plan.json"
+        plan = json.loads(plan_path.read_text()) if plan_path.is_file() else None
+        if plan and heartbeat.is_file():  # the segment a killed study left: its time up to the last beat
+            beat = json.loads(heartbeat.read_text() or "null")
+            if beat:
+                plan["segments"][-1]["wall_s"] = round(beat["last"] - beat["start"], 1)
         self.ledger.close_open_segment(heartbeat)
         if result_path.is_file():
             done = json.loads(result_path.read_text())
             if done["steps"] == self.s.probe_steps:
                 self.say(f"[probe] {policy} lr {lr_label(lr)}: done earlier, skipped")
                 return done
-        out_dir = run_dir / "train"
-        shutil.rmtree(out_dir, ignore_errors=True)  # a cut probe starts again: it is short, and has no checkpoint
-        cmd = [*lerobot_train_command(self.s, self.L, [*train_flags(policy, self.s, self.L), *lr_flags(policy, lr)],
-                                      out_dir),
-               f"--steps={self.s.probe_steps}", f"--log_freq={LOG_FREQ}", "--save_checkpoint=false"]
-        log = run_dir / "train.log"
-        self.say(f"[probe] {policy} lr {lr_label(lr)}: {self.s.probe_steps} steps")
-        rec = run_logged(cmd, log, subprocess_env(), self.ledger, {"run": name, "kind": "probe"}, heartbeat)
+        out_dir, log = run_dir / "train", run_dir / "train.log"
+        steps, save_freq = self.s.probe_steps, probe_save_freq(self.s.probe_steps)
+        last = last_checkpoint(out_dir)
+        segment = {"log_index": len(log_segments(log)), "start_step": 0}  # the index run_logged's next one gets
+        if plan is None or plan["steps"] != steps or last is None:
+            shutil.rmtree(out_dir, ignore_errors=True)  # nothing to resume (or another step count): from zero
+            plan = {"lr": lr, "steps": steps, "save_freq": save_freq, "segments": [segment]}
+            cmd = [*lerobot_train_command(self.s, self.L, [*train_flags(policy, self.s, self.L),
+                                                           *lr_flags(policy, lr)], out_dir),
+                   f"--steps={steps}", f"--log_freq={LOG_FREQ}", f"--save_freq={save_freq}"]
+            self.say(f"[probe] {policy} lr {lr_label(lr)}: {steps} steps")
+        else:
+            segment["start_step"] = keep_newest_checkpoint(out_dir)
+            plan["segments"].append(segment)
+            cmd = [bin_path("lerobot-train"), "--resume=true", f"--config_path={last / 'train_config.json'}",
+                   f"--steps={steps}", f"--log_freq={LOG_FREQ}", f"--save_freq={plan['save_freq']}"]
+            self.say(f"[probe] {policy} lr {lr_label(lr)}: resume at step {segment['start_step']}/{steps}")
+        run_dir.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(plan_path, json.dumps(plan, indent=1))
+        rec = run_logged(cmd, log, subprocess_env(), self.ledger, {"run": name, "kind": "probe"}, heartbeat,
+                         progress=lambda: keep_newest_checkpoint(out_dir))
+        segment["wall_s"] = rec["wall_s"]
+        atomic_write_text(plan_path, json.dumps(plan, indent=1))
         if rec["returncode"] != 0:
             raise RuntimeError(f"lerobot-train failed for {name} (exit {rec['returncode']}); log {log}:\n{tail(log)}")
-        result = {"lr": lr, "steps": self.s.probe_steps, "wall_s": rec["wall_s"], **score(logged_losses(log))}
-        if result["logged"] < self.s.probe_steps // LOG_FREQ:
-            raise RuntimeError(f"{name}: {result['logged']} losses logged, expected {self.s.probe_steps // LOG_FREQ} "
+        result = {"lr": lr, "steps": steps, "wall_s": round(sum(s.get("wall_s", 0.0) for s in plan["segments"]), 1),
+                  "segments": len(plan["segments"]), **score(logged_losses(log, plan["segments"]))}
+        if result["logged"] != steps // LOG_FREQ:
+            raise RuntimeError(f"{name}: {result['logged']} losses logged, expected {steps // LOG_FREQ} "
                                f"(one per {LOG_FREQ} steps); log {log}")
         atomic_write_text(result_path, json.dumps(result, indent=1))
         shutil.rmtree(out_dir, ignore_errors=True)  # nothing in it is used again

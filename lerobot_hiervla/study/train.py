@@ -115,11 +115,16 @@ def last_checkpoint(out: Path) -> Path | None:
     return last if checkpoints(out) and (last / "train_config.json").is_file() else None
 
 
+def log_segments(log: Path) -> list[str]:
+    """The outputs of a run's log segments, oldest first (each starts with a `$ <command>` line that
+    `run_logged` writes); [] for a log without one."""
+    return ["$ " + part for part in log.read_text().split("\n$ ")[1:]] if log.is_file() else []
+
+
 def last_segment(log: Path) -> str:
-    """The output of the newest segment in a run's log (each segment starts with a `$ <command>` line)."""
-    text = log.read_text()
-    start = text.rfind("\n$ ")
-    return text[start:] if start >= 0 else text
+    """The output of the newest segment in a run's log (all of it if it has no `$ <command>` line)."""
+    segments = log_segments(log)
+    return segments[-1] if segments else log.read_text()
 
 
 def step_seconds(log: Path, warmup: int = CALIB_WARMUP) -> float | None:
