@@ -41,8 +41,8 @@ class FakeTrain:
             lr, start = train_config["lr"], int(config.parents[1].resolve().name)
         else:
             out, lr, start = Path(flag(cmd, "output_dir")), float(flag(cmd, "policy.optimizer_lr")), 0
-            assert f"--policy.optimizer_lr_backbone={probe_mod.lr_label(lr)}" in cmd  # ACT's backbone follows
-            assert "--policy.type=act" in cmd
+            if flag(cmd, "policy.type") == "act":  # ACT's backbone follows
+                assert f"--policy.optimizer_lr_backbone={probe_mod.lr_label(lr)}" in cmd
         log.parent.mkdir(parents=True, exist_ok=True)
         with open(log, "a") as f:
             f.write(f"\n$ {' '.join(cmd)}\n")
@@ -113,21 +113,22 @@ def test_the_learning_rate_probe_adds_the_default_scores_late_losses_and_reruns_
     expected = sum(loss(1e-4, step) for step in range(310, 401, 10)) / 10
     assert runs["1e-4"]["loss_last_quarter"] == pytest.approx(expected, abs=2e-4) and runs["1e-4"]["logged"] == 40
     assert runs["1e-4"]["segments"] == 1 and runs["1e-4"]["wall_s"] == pytest.approx(40.0)
-    assert out["best"] == {"act": "1e-4"} and out["frames_unseen"]  # 400 x 16 samples < 10,000 training frames
+    assert out["best"] == {"act": "1e-4"} and out["frames_unseen"] == {"act": True}  # 400 x 16 < 10,000 frames
     assert out["suggested_flags"] == ["act=--policy.optimizer_lr=1e-4", "act=--policy.optimizer_lr_backbone=1e-4"]
     assert json.loads((layout.root / "probe.json").read_text()) == out
     assert not any((layout.root / "probe" / "act" / lr / "train").exists() for lr in runs)  # nothing left behind
     table = "\n".join(probe_table(out))
-    assert "| act | 1e-4 (lowest) |" in table and "| act | 1e-3 | diverged |" in table
+    assert "| act | 400 | 1e-4 (lowest) |" in table and "| act | 400 | 1e-3 | diverged |" in table
 
     fake.calls.clear()
     probe_mod.Prober(settings, layout, ledger, said.append).run_all()
     assert fake.calls == []  # a rerun trains nothing again
     settings.probe_steps = 800  # another step count is another probe; 800 x 16 > 10,000 frames
     again = probe_mod.Prober(settings, layout, ledger, said.append).run_all()
-    assert len(fake.calls) == 3 and not again["frames_unseen"] and any("memorisation" in m for m in said)
+    assert len(fake.calls) == 3 and again["frames_unseen"] == {"act": False} and any("memorisation" in m for m in said)
     assert all(flag(c, "save_freq") == "200" and flag(c, "resume") is None for c in fake.calls)
     assert len(ledger.records(kind="probe")) == 6
+    assert "more samples than training frames" in "\n".join(probe_table(again))
 
     with pytest.raises(ValueError, match=r"no learning-rate probe for \['hiervla'\]"):
         probe_mod.Prober(Settings(policies=["hiervla", "act"]), layout, ledger).run_all()
@@ -172,3 +173,26 @@ def test_a_cut_probe_run_resumes_from_its_newest_checkpoint_and_scores_as_if_unc
     settings.probe_steps, fake.cut_after, fake.calls = 400, None, []
     probe_mod.Prober(settings, layout, ledger, said.append).run_all()
     assert [flag(c, "resume") for c in fake.calls] == [None]  # 1e-5 at 400 steps was done; 1e-4 from zero
+
+
+def test_each_policy_keeps_its_own_probe_step_count_and_choice(tmp_path, monkeypatch):
+    """A slow policy probed in its own invocation at fewer steps leaves the other policy's runs, step count
+    and chosen learning rate as they were; a probe.json from before steps were per policy is converted."""
+    fake = FakeTrain(lambda lr, step: abs(math.log10(lr) + 3.5) + 10.0 / step)
+    monkeypatch.setattr(probe_mod, "run_logged", fake)
+    layout, ledger = recorded_data(tmp_path / "wd"), Ledger(tmp_path / "ledger.jsonl")
+    probe_mod.Prober(Settings(policies=["act"], probe_lrs=[3e-4], probe_steps=400), layout, ledger, print).run_all()
+    path = layout.root / "probe.json"
+    old_style = json.loads(path.read_text())
+    old_style["steps"], old_style["frames_unseen"] = 400, True  # as written before
+    path.write_text(json.dumps(old_style))
+    out = probe_mod.Prober(Settings(policies=["diffusion"], probe_lrs=[3e-4], probe_steps=200), layout, ledger,
+                           print).run_all()
+    assert out["steps"] == {"act": 400, "diffusion": 200}
+    assert out["best"] == {"act": "3e-4", "diffusion": "3e-4"}  # ACT's choice survives diffusion's probe
+    assert set(out["runs"]["diffusion"]) == {"1e-4", "3e-4"}  # Diffusion Policy's default is 1e-4
+    assert out["suggested_flags"] == ["act=--policy.optimizer_lr=3e-4", "act=--policy.optimizer_lr_backbone=3e-4",
+                                      "diffusion=--policy.optimizer_lr=3e-4"]
+    table = "\n".join(probe_table(out))
+    assert "| act | 400 | 3e-4 (lowest) |" in table and "| diffusion | 200 | 3e-4 (lowest) |" in table
+    assert "| diffusion | 200 | 1e-4 |" in table

@@ -126,7 +126,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--probe-lrs", type=float, nargs="+", default=d.probe_lrs, metavar="LR",
                    help="--steps probe: learning rates to try per policy; its LeRobot default is always added")
     p.add_argument("--probe-steps", type=int, default=d.probe_steps,
-                   help="--steps probe: training steps per learning rate (40 with --quick)")
+                   help="--steps probe: training steps per learning rate (40 with --quick); recorded per policy, so "
+                        "a slow policy can be probed in its own invocation with fewer")
     p.add_argument("--no-nas-sweep", dest="nas_sweep", action="store_false",
                    help="skip the n_action_steps sweep (1, 2, 3, 5, 10) of the final HierVLA")
     p.add_argument("--nas-sweep", dest="nas_sweep", action="store_true", help="run it with --quick too")

@@ -3,7 +3,7 @@
 For every policy and learning rate, `lerobot-train` runs a fixed number of steps with the study's flags and
 the policy's own LR schedule; the score is the mean logged training loss over the last quarter of those
 steps. While steps x batch stays below one pass over the training frames, a batch's frames are mostly new to
-the run when its loss is logged (`frames_unseen` in `probe.json`); their episodes are not, since neighbouring
+the run when its loss is logged (`frames_unseen` per policy in `probe.json`); their episodes are not, since neighbouring
 frames were trained on, so the score measures the fit to the training episodes, not generalisation to new ones.
 The evaluation init states play no part. Each policy's default learning rate is always among the candidates, so the probe can only keep or beat
 the default. Scores compare the learning rates of one policy, never two policies (their losses differ).
@@ -111,6 +111,17 @@ def train_frames(layout: Layout, settings: Settings) -> int:
     return sum(e["length"] for e in training_records(layout, settings))
 
 
+def per_policy(probe: dict) -> dict:
+    """`probe.json` with `steps` and `frames_unseen` per policy: each policy may be probed by its own
+    invocation, at its own step count (a slow one at fewer steps), without undoing another's choice. Files
+    written when both were one value for the whole probe are converted."""
+    probe.setdefault("runs", {})
+    for key in ("steps", "frames_unseen"):
+        if not isinstance(probe.get(key), dict):
+            probe[key] = {p: probe[key] for p in probe["runs"]} if key in probe else {}
+    return probe
+
+
 class Prober:
     def __init__(self, settings: Settings, layout: Layout, ledger: Ledger, say=print):
         self.s, self.L, self.ledger, self.say = settings, layout, ledger, say
@@ -126,28 +137,33 @@ class Prober:
         frames = train_frames(self.L, self.s)
         samples = self.s.probe_steps * self.s.batch_size
         path = self.L.root / PROBE_FILE
-        out = json.loads(path.read_text()) if path.is_file() else {}
-        out.update(steps=self.s.probe_steps, batch_size=self.s.batch_size, train_frames=frames,
-                   frames_unseen=samples < frames, score="mean logged training loss over the last quarter of the steps")
-        runs = out.setdefault("runs", {})
+        out = per_policy(json.loads(path.read_text())) if path.is_file() else per_policy({})
+        runs = out["runs"]
+        out.update(batch_size=self.s.batch_size, train_frames=frames,
+                   score="mean logged training loss over the last quarter of the steps")
+        out.setdefault("best", {})
         for policy in self.s.policies:
+            out["steps"][policy], out["frames_unseen"][policy] = self.s.probe_steps, samples < frames
             for lr in candidates(policy, self.s.probe_lrs):
                 runs.setdefault(policy, {})[lr_label(lr)] = self.run_one(policy, lr)
                 atomic_write_text(path, json.dumps(out, indent=1))
-        out["best"] = {}
-        for policy in self.s.policies:
             scored = {k: r["loss_last_quarter"] for k, r in runs[policy].items()
                       if r["steps"] == self.s.probe_steps and r["loss_last_quarter"] is not None}
+            out["best"].pop(policy, None)
             if scored:
                 out["best"][policy] = min(scored, key=scored.get)
         out["suggested_flags"] = [f"{p}={f}" for p, lr in out["best"].items() for f in lr_flags(p, float(lr))]
         atomic_write_text(path, json.dumps(out, indent=1))
-        if not out["frames_unseen"]:
+        if samples >= frames:
             self.say(f"[probe] {samples} samples >= {frames} training frames: later batches repeat frames that "
                      "were trained on, so the scores also measure memorisation")
-        for p, lr in out["best"].items():
-            self.say(f"[probe] {p}: lowest loss at lr {lr}; train with "
-                     + " ".join(f"--policy-flag {p}={f}" for f in lr_flags(p, float(lr))))
+        for p in self.s.policies:
+            if p in out["best"]:
+                lr = out["best"][p]
+                self.say(f"[probe] {p}: lowest loss at lr {lr}; train with "
+                         + " ".join(f"--policy-flag {p}={f}" for f in lr_flags(p, float(lr))))
+            else:
+                self.say(f"[probe] {p}: every learning rate diverged at {self.s.probe_steps} steps; try lower ones")
         return out
 
     def run_one(self, policy: str, lr: float) -> dict:

@@ -15,7 +15,7 @@ from pathlib import Path
 from lerobot_hiervla.study.data import demos_command, training_records
 from lerobot_hiervla.study.evaluate import STATS_FILE, eval_info, task_success
 from lerobot_hiervla.study.ledger import Ledger
-from lerobot_hiervla.study.probe import PROBE_FILE
+from lerobot_hiervla.study.probe import PROBE_FILE, per_policy
 from lerobot_hiervla.study.protocol import (
     ABLATIONS, CHANGES, EVAL_OVERRIDES, NAS_SWEEP, Layout, Settings, base_policy,
 )
@@ -151,7 +151,7 @@ def collect(s: Settings, layout: Layout, ledger: Ledger) -> dict:
             res["not_run"].append(f"hiervla skill_prefetch_steps={k}: not evaluated")
     probe = layout.root / PROBE_FILE
     if probe.is_file():
-        res["lr_probe"] = json.loads(probe.read_text())
+        res["lr_probe"] = per_policy(json.loads(probe.read_text()))
     if not res["learning_curves"]:
         why = "off in these settings (--quick or --no-curve)" if not s.curve else "no intermediate checkpoints evaluated"
         res["not_run"].append(f"learning curves: {why}")
@@ -175,18 +175,21 @@ def write_report(s: Settings, layout: Layout, ledger: Ledger, results_dir: Path)
 
 
 def probe_table(probe: dict) -> list[str]:
-    held = ("frames new to the run, from its training episodes" if probe["frames_unseen"]
-            else "frames partly trained on already: more samples than training frames")
     lines = ["", "## Learning-rate probe (training data only)", "",
-             f"{probe['steps']} steps per learning rate, batch {probe['batch_size']}, on the {probe['train_frames']} "
-             f"training frames; score: {probe['score']} (a loss on {held}; lower is better, comparable within a policy "
-             "only).", "", "| policy | lr | score | final loss | wall s |", "|---|---:|---:|---:|---:|"]
+             f"Batch {probe['batch_size']}, on the {probe['train_frames']} training frames; score: {probe['score']} "
+             "(lower is better, comparable within a policy only). While steps x batch stays below the training "
+             "frames, it is a loss on frames new to the run, from its training episodes.", "",
+             "| policy | steps | lr | score | final loss | wall s |", "|---|---:|---:|---:|---:|---:|"]
     for policy, runs in probe["runs"].items():
-        for lr, r in sorted(runs.items(), key=lambda kv: float(kv[0])):
+        for lr, r in sorted(runs.items(), key=lambda kv: (kv[1]["steps"], float(kv[0]))):
             sc = "diverged" if r["diverged"] else r["loss_last_quarter"]
             best = " (lowest)" if probe.get("best", {}).get(policy) == lr else ""
             final = "–" if r["final_loss"] is None else r["final_loss"]
-            lines.append(f"| {policy} | {lr}{best} | {sc} | {final} | {r['wall_s']:.0f} |")
+            lines.append(f"| {policy} | {r['steps']} | {lr}{best} | {sc} | {final} | {r['wall_s']:.0f} |")
+    seen = [p for p, unseen in probe.get("frames_unseen", {}).items() if not unseen]
+    if seen:
+        lines += ["", f"{', '.join(seen)}: more samples than training frames, so the later losses are partly on "
+                  "frames already trained on (they also measure memorisation)."]
     return lines
 
 
