@@ -61,18 +61,23 @@ class Ledger:
     def wall_s(self, run: str, kinds=("calibrate", "train")) -> float:
         return sum(r["wall_s"] for r in self.records(run) if r.get("kind") in kinds)
 
-    def close_open_segment(self, heartbeat: Path) -> None:
-        """A heartbeat left by a killed study: record its time (to the last beat) and remove it."""
+    def close_open_segment(self, heartbeat: Path) -> dict | None:
+        """A heartbeat left by a killed study: record its time (to the last beat) and remove it.
+
+        Returns the ledger record it added (None: no heartbeat, or one cut before its first beat)."""
         if not heartbeat.exists():
-            return
+            return None
         try:
             hb = json.loads(heartbeat.read_text())
         except json.JSONDecodeError:
             hb = None
+        record = None
         if hb:
-            self.add(**{**hb["record"], "wall_s": round(hb["last"] - hb["start"], 1), "interrupted": True,
-                        "step": hb.get("step")})
+            record = {**hb["record"], "wall_s": round(hb["last"] - hb["start"], 1), "interrupted": True,
+                      "step": hb.get("step")}
+            self.add(**record)
         heartbeat.unlink()
+        return record
 
 
 def run_logged(cmd: list[str], log: Path, env: dict, ledger: Ledger, record: dict, heartbeat: Path,

@@ -171,11 +171,9 @@ class Prober:
         run_dir = self.L.root / name
         result_path, heartbeat, plan_path = run_dir / "result.json", run_dir / "segment.json", run_dir / "plan.json"
         plan = json.loads(plan_path.read_text()) if plan_path.is_file() else None
-        if plan and heartbeat.is_file():  # the segment a killed study left: its time up to the last beat
-            beat = json.loads(heartbeat.read_text() or "null")
-            if beat:
-                plan["segments"][-1]["wall_s"] = round(beat["last"] - beat["start"], 1)
-        self.ledger.close_open_segment(heartbeat)
+        killed = self.ledger.close_open_segment(heartbeat)
+        if plan and killed:  # the segment a killed study left: its time up to the last beat
+            plan["segments"][-1]["wall_s"] = killed["wall_s"]
         if result_path.is_file():
             done = json.loads(result_path.read_text())
             if done["steps"] == self.s.probe_steps:
