@@ -25,12 +25,13 @@ class FakeTrain:
     """Stands in for `run_logged(lerobot-train ...)`: logs `loss(lr, step)` every 10 steps and saves a
     checkpoint every --save_freq steps, laid out as lerobot-train does. With `cut_after=(lr, step)` the study
     is "killed" at that step: the heartbeat is left behind, nothing reaches the ledger, and what was logged
-    after the last checkpoint is garbage (it must not count)."""
+    after the last checkpoint is garbage (it must not count). `stop_when` is asked after each logged loss, as
+    `run_logged` asks it after each heartbeat; when true the run stops there (`last_step` records where)."""
 
     def __init__(self, loss):
-        self.loss, self.calls, self.cut_after = loss, [], None
+        self.loss, self.calls, self.cut_after, self.last_step = loss, [], None, {}
 
-    def __call__(self, cmd, log, env, ledger, record, heartbeat, progress=None, **_):
+    def __call__(self, cmd, log, env, ledger, record, heartbeat, progress=None, stop_when=None, **_):
         cmd = list(map(str, cmd))
         self.calls.append(cmd)
         steps, save_freq = int(flag(cmd, "steps")), int(flag(cmd, "save_freq"))
@@ -44,7 +45,8 @@ class FakeTrain:
             if flag(cmd, "policy.type") == "act":  # ACT's backbone follows
                 assert f"--policy.optimizer_lr_backbone={probe_mod.lr_label(lr)}" in cmd
         log.parent.mkdir(parents=True, exist_ok=True)
-        with open(log, "a") as f:
+        early = False
+        with open(log, "a", buffering=1) as f:
             f.write(f"\n$ {' '.join(cmd)}\n")
             for step in range(start + 1, steps + 1):
                 cut = self.cut_after is not None and self.cut_after == (lr, step)
@@ -53,6 +55,10 @@ class FakeTrain:
                         and step > self._last_checkpoint(out) else self.loss(lr, step)
                     f.write(f"step:{step} smpl:{16 * step} loss:{loss:.4f} grdn:1.000 lr:{lr:.1e} "
                             f"updt_s:0.1 data_s:0.0\n")
+                    self.last_step[lr] = step
+                    early = stop_when is not None and stop_when()
+                    if early:
+                        break
                 if step % save_freq == 0 or step == steps:
                     self._save(out, step, lr)
                     progress()
@@ -61,8 +67,8 @@ class FakeTrain:
                     heartbeat.write_text(json.dumps({"record": record, "start": now - 30.0, "last": now,
                                                      "pid": 1, "step": progress()}))
                     raise KeyboardInterrupt("the study was killed")
-        rec = {**record, "wall_s": 0.1 * (steps - start), "returncode": 0, "stopped_at_deadline": False,
-               "stopped_early": False}
+        rec = {**record, "wall_s": 0.1 * (self.last_step[lr] - start), "returncode": -15 if early else 0,
+               "stopped_at_deadline": False, "stopped_early": early}
         ledger.add(**rec)
         return rec
 
@@ -110,6 +116,10 @@ def test_the_learning_rate_probe_adds_the_default_scores_late_losses_and_reruns_
     assert all(flag(c, "save_freq") == "100" for c in fake.calls)  # a checkpoint every quarter
     runs = out["runs"]["act"]
     assert runs["1e-3"]["diverged"] and runs["1e-3"]["loss_last_quarter"] is None
+    assert runs["1e-3"]["non_finite_at_step"] == 380 and fake.last_step[1e-3] == 380  # stopped at its first nan
+    assert runs["1e-3"]["logged"] == 38 and runs["1e-3"]["wall_s"] == pytest.approx(38.0)
+    assert "[probe] act lr 1e-3: non-finite loss at step 380; stopped there (diverged)" in said
+    assert "non_finite_at_step" not in runs["1e-4"]
     expected = sum(loss(1e-4, step) for step in range(310, 401, 10)) / 10
     assert runs["1e-4"]["loss_last_quarter"] == pytest.approx(expected, abs=2e-4) and runs["1e-4"]["logged"] == 40
     assert runs["1e-4"]["segments"] == 1 and runs["1e-4"]["wall_s"] == pytest.approx(40.0)

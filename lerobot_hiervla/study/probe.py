@@ -11,7 +11,7 @@ the default. Scores compare the learning rates of one policy, never two policies
 A probe run saves a checkpoint every quarter of its steps (only the newest is kept). A cut run resumes from
 it with `lerobot-train --resume=true`, whose data order continues sample-exactly, and its score joins the
 losses each segment logged up to where the next one resumed (`segments` in `plan.json`), so a cut run
-scores as if it had not been cut. A Diffusion Policy run is ~95 minutes on a 2-core CPU: without this, a
+scores as if it had not been cut. A run that logs a nan/inf loss is stopped there (diverged). A Diffusion Policy run is ~95 minutes on a 2-core CPU: without this, a
 run cut near its end would start again from zero.
 
 HierVLA trains in two stages from one command; its learning rates (`--policy.skill_stage_lr`,
@@ -87,6 +87,12 @@ def score(losses: list[float]) -> dict:
     final = losses[-1] if losses and math.isfinite(losses[-1]) else None  # JSON has no nan
     return {"loss_last_quarter": None if diverged or not last else round(sum(last) / len(last), 4),
             "final_loss": final, "logged": len(losses), "diverged": diverged}
+
+
+def diverged_so_far(log: Path, segments: list[dict]) -> bool:
+    """Whether the run has logged a nan/inf loss: the probe then stops it, since training on from non-finite
+    weights only spends the CPU, and the run scores as diverged either way."""
+    return any(not math.isfinite(x) for x in logged_losses(log, segments))
 
 
 def probe_save_freq(steps: int) -> int:
@@ -199,14 +205,20 @@ class Prober:
         run_dir.mkdir(parents=True, exist_ok=True)
         atomic_write_text(plan_path, json.dumps(plan, indent=1))
         rec = run_logged(cmd, log, subprocess_env(), self.ledger, {"run": name, "kind": "probe"}, heartbeat,
-                         progress=lambda: keep_newest_checkpoint(out_dir))
+                         progress=lambda: keep_newest_checkpoint(out_dir),
+                         stop_when=lambda: diverged_so_far(log, plan["segments"]))
         segment["wall_s"] = rec["wall_s"]
         atomic_write_text(plan_path, json.dumps(plan, indent=1))
-        if rec["returncode"] != 0:
+        if rec["returncode"] != 0 and not rec["stopped_early"]:
             raise RuntimeError(f"lerobot-train failed for {name} (exit {rec['returncode']}); log {log}:\n{tail(log)}")
         result = {"lr": lr, "steps": steps, "wall_s": round(sum(s.get("wall_s", 0.0) for s in plan["segments"]), 1),
                   "segments": len(plan["segments"]), **score(logged_losses(log, plan["segments"]))}
-        if result["logged"] != steps // LOG_FREQ:
+        if rec["stopped_early"]:  # diverged: what it would log from non-finite weights cannot change its score
+            losses = logged_losses(log, plan["segments"])
+            result["non_finite_at_step"] = next(i + 1 for i, x in enumerate(losses) if not math.isfinite(x)) * LOG_FREQ
+            self.say(f"[probe] {policy} lr {lr_label(lr)}: non-finite loss at step {result['non_finite_at_step']}; "
+                     "stopped there (diverged)")
+        elif result["logged"] != steps // LOG_FREQ:
             raise RuntimeError(f"{name}: {result['logged']} losses logged, expected {steps // LOG_FREQ} "
                                f"(one per {LOG_FREQ} steps); log {log}")
         atomic_write_text(result_path, json.dumps(result, indent=1))
