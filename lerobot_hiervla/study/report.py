@@ -224,9 +224,9 @@ def markdown(res: dict, s: Settings, layout: Layout) -> str:
         for p, r in res["policies"].items():
             for run, t in r["training"].items():
                 if t.get("refund_s"):
-                    lines.append(f"- {run}: a cut stopped training {t['refund_s']:.0f} s after its last checkpoint; "
-                                 "that training is in no model, so the time was given back and the run resumed from "
-                                 "the checkpoint (the wall-clock above includes the lost time).")
+                    lines.append(f"- {run}: cuts lost {t['refund_s']:.0f} s of training that is in no model (after "
+                                 "its last checkpoint, or before its first); that time was given back and the run "
+                                 "resumed from its checkpoint or started again (the wall-clock above includes it).")
     if res["nas_sweep"]:
         lines += ["", "## HierVLA, executed low-level steps per chunk (Table II style)", "",
                   "| n_action_steps | success % | episodes | VLM calls / ep |", "|---:|---:|---:|---:|"]

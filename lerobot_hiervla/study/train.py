@@ -10,7 +10,8 @@ segment whose next regular checkpoint is beyond its first half saves every quart
 too is measured and corrected (those extra checkpoints are deleted once a newer one exists). A deadline
 stops the trainer when the budget is spent, keeping the last checkpoint; the training it cut after that
 checkpoint is in no model, so that time is given back once (`refund_s` in the state) and the run resumes
-from the checkpoint with the steps that fit. Before any segment resumes, a plan that would overrun the budget at
+from the checkpoint with the steps that fit; a segment cut by the study's end before the run's first checkpoint
+is given back whole (the run starts again from zero). Before any segment resumes, a plan that would overrun the budget at
 the pace measured so far is shortened to fit (free then: the segment pays its start-up either way; left alone,
 the deadline would cut the overrun after the last checkpoint). A rerun resumes with
 `--resume=true --config_path=<run>/train/checkpoints/last/...`.
@@ -253,7 +254,7 @@ class Trainer:
             target = state.get("target_steps")
             if target is None and last is not None and fixed is None:  # calibrated: plan the rest
                 per_step = step_seconds(log, 0 if self.s.quick else CALIB_WARMUP) or 1.0
-                calib_wall = self.ledger.wall_s(name)
+                calib_wall = self.ledger.wall_s(name) - state.get("refund_s", 0.0)  # given back: not start-up
                 cache_s = skill_cache_build_s(self.L.skill_cache, state.get("calibration_started_unix", math.inf))
                 target, startup = plan_steps(budget_s, calib_wall, step_now, per_step, cache_s)
                 state.update(target_steps=target, save_freq=max(1, math.ceil(target / self.s.n_checkpoints)),
@@ -369,8 +370,15 @@ class Trainer:
         """(seconds, segment index, "deadline" | "interrupted"): the training that the run's last segment did
         after its last checkpoint (`step_now`), when that segment was cut (by its deadline, or by the study's
         end) and no refund was given for it yet; (0, -1, "") otherwise. Deadline cuts are given back once per
-        run; a checkpoint whose time was not recorded (the study died first) gives nothing back."""
+        run; a checkpoint whose time was not recorded (the study died first) gives nothing back. A run with no
+        checkpoint yet whose segment the study's end cut gets that whole segment back: the run starts again
+        from zero, so none of it is in any model."""
         records = [r for r in self.ledger.records(name) if r.get("kind") in ("calibrate", "train")]
+        if records and step_now == 0 and not ckpt_times:
+            rec, seg = records[-1], len(records) - 1
+            if rec.get("interrupted") and seg not in state.get("refunded_segments", []) and rec["wall_s"] > 0:
+                return rec["wall_s"], seg, "interrupted"
+            return 0.0, -1, ""
         if (not records or str(step_now) not in ckpt_times or max(map(int, ckpt_times)) != step_now
                 or len(records) - 1 in state.get("refunded_segments", [])):
             return 0.0, -1, ""
