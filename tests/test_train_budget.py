@@ -46,25 +46,33 @@ def _checkpoint(out, step):  # laid out as lerobot-train writes one
     last.symlink_to(d.name)
 
 
-def simulated_lerobot_train(out, clock, before=None):
+def simulated_lerobot_train(out, clock, before=None, loss=lambda step: 0.5):
     """A fake `run_logged(lerobot-train ...)` that takes simulated time: 30 s of start-up, then 0.5 s per step
-    from the newest checkpoint in `out` to `--steps`, then a checkpoint there. `before(record, heartbeat)` runs
-    first and returns extra seconds the segment spent (a cache build), or raises (the study was stopped)."""
+    from the newest checkpoint in `out` to `--steps` (each logging `loss(step)`; `stop_when` is asked every
+    10 steps, as `run_logged` asks it after each heartbeat), then a checkpoint there. `before(record, heartbeat)`
+    runs first and returns extra seconds the segment spent (a cache build), or raises (the study was stopped)."""
     from lerobot_hiervla.study import train as train_mod
 
-    def fake(cmd, log, env, ledger, record, heartbeat, deadline=None, progress=None, **_):
+    def fake(cmd, log, env, ledger, record, heartbeat, deadline=None, progress=None, stop_when=None, **_):
         log.parent.mkdir(parents=True, exist_ok=True)
         extra = before(record, heartbeat) if before else 0.0
         steps = int(next(a for a in cmd if a.startswith("--steps=")).split("=")[1])
-        start_step = max(train_mod.checkpoints(out), default=0)
-        wall = extra + 30.0 + (steps - start_step) * 0.5
-        with open(log, "a") as f:
-            f.write(f"\n$ {' '.join(map(str, cmd))}\n" + "step:1 updt_s:0.480 data_s:0.020\n" * (steps - start_step))
+        start_step = step = max(train_mod.checkpoints(out), default=0)
+        early = False
+        with open(log, "a", buffering=1) as f:
+            f.write(f"\n$ {' '.join(map(str, cmd))}\n")
+            while step < steps and not early:
+                step += 1
+                f.write(f"step:{step} smpl:{16 * step} loss:{loss(step):.3f} updt_s:0.480 data_s:0.020\n")
+                early = stop_when is not None and step % 10 == 0 and stop_when()
+        wall = extra + 30.0 + (step - start_step) * 0.5
         clock[0] += wall - extra
-        _checkpoint(out, steps)
-        (out / "checkpoints" / "last" / "pretrained_model" / "train_config.json").write_text("{}")
+        if not early:
+            _checkpoint(out, steps)
+            (out / "checkpoints" / "last" / "pretrained_model" / "train_config.json").write_text("{}")
         progress()
-        rec = {**record, "wall_s": wall, "returncode": 0, "stopped_at_deadline": False, "stopped_early": False}
+        rec = {**record, "wall_s": wall, "returncode": -15 if early else 0, "stopped_at_deadline": False,
+               "stopped_early": early}
         ledger.add(**rec)
         return rec
     return fake
@@ -305,9 +313,69 @@ def test_a_calibration_cut_before_the_first_checkpoint_is_given_back_whole(tmp_p
     assert calls == ["calibrate", "calibrate", "train"] and not (out / "partial").exists()  # from zero
     assert ledger.records("r")[0]["interrupted"] and ledger.records("r")[0]["wall_s"] == 200.0
     assert state["refund_s"] == 200.0 and state["refunded_segments"] == [0]
-    assert any("lost 200s" in m and "given back" in m for m in said)
+    assert "[train] r: a cut (interrupted) lost 200s of training before the run's first checkpoint (it starts again); " \
+           "given back" in said
     calib_wall = 30.0 + CALIB_STEPS * 0.5
     assert state["calibration_wall_s"] == calib_wall and state["startup_s"] == pytest.approx(30.0)
     assert state["target_steps"] == CALIB_STEPS + int((2000.0 - calib_wall - 30.0) / 0.5 * 0.95)  # as if uncut
     assert state["done"] and state["finished_by"] == "steps" and state["steps_reached"] == state["target_steps"]
     assert state["wall_s"] == pytest.approx(200.0 + calib_wall + 30.0 + (state["target_steps"] - CALIB_STEPS) * 0.5)
+
+
+def test_a_run_whose_loss_goes_nan_is_stopped_and_trained_again_only_with_other_flags(tmp_path, monkeypatch):
+    """The loss goes nan at step 100 under lr 3e-3: the run stops there (not at its last step) and says so; a
+    rerun with the same flags refuses to train; one with a lower learning rate sets the diverged run aside
+    (folder, log, ledger records) and trains from zero on a budget that does not pay for the diverged one."""
+    from lerobot_hiervla.study import train as train_mod
+    from lerobot_hiervla.study.cli import SettingsConflict, check_and_store_settings, settings_from_args
+    from lerobot_hiervla.study.ledger import Ledger
+    from lerobot_hiervla.study.protocol import Layout, Settings
+    from lerobot_hiervla.study.divergence import TrainingDiverged, diverged_runs, divergence, train_log
+    from lerobot_hiervla.study.train import Trainer
+
+    clock = [10_000.0]
+    monkeypatch.setattr(train_mod.time, "time", lambda: clock[0])
+    layout, ledger = Layout(tmp_path / "wd"), Ledger(tmp_path / "ledger.jsonl")
+    out, fast, slow = layout.run("act") / "train", ["--policy.optimizer_lr=3e-3"], ["--policy.optimizer_lr=1e-3"]
+    monkeypatch.setattr(train_mod, "run_logged", simulated_lerobot_train(
+        out, clock, loss=lambda step: float("nan") if step >= 100 else 0.5))
+    check_and_store_settings(settings_from_args(["--policy-flag", f"act={fast[0]}"])[0], layout)
+    with pytest.raises(TrainingDiverged, match=r"act: the training loss became non-finite at step 100 with flags "
+                                               r"\['--policy.optimizer_lr=3e-3'\]"):
+        Trainer(Settings(), layout, ledger, say=lambda m: None).run("act", fast, 2000.0)
+    state = json.loads((layout.run("act") / "state.json").read_text())
+    assert state["diverged"] == {"at_step": 100, "flags": fast, "last_checkpoint": 40} and not state.get("done")
+    assert ledger.records("act")[-1]["stopped_early"]  # stopped at the nan, not trained on to its planned end
+    assert divergence(layout, "act")["at_step"] == 100
+    spent = ledger.wall_s("act")
+    with pytest.raises(TrainingDiverged):  # the same flags again: nothing trains
+        Trainer(Settings(), layout, ledger, say=lambda m: None).run("act", fast, 2000.0)
+    assert ledger.wall_s("act") == spent
+
+    layout.runs.mkdir(exist_ok=True)
+    (layout.run("hiervla")).mkdir()  # a policy that did not diverge keeps its flags frozen
+    with pytest.raises(SettingsConflict, match="hiervla"):
+        check_and_store_settings(settings_from_args(["--policy-flag", f"act={slow[0]}",
+                                                     "--policy-flag", "hiervla=--policy.control_stage_lr=1"])[0], layout)
+    check_and_store_settings(settings_from_args(["--policy-flag", f"act={slow[0]}"])[0], layout)  # diverged: allowed
+    said = []
+    monkeypatch.setattr(train_mod, "run_logged", simulated_lerobot_train(out, clock))
+    state = Trainer(Settings(), layout, ledger, say=said.append).run("act", slow, 2000.0)
+    assert state["done"] and state["flags"] == slow and state["steps_reached"] == state["target_steps"]
+    assert state["wall_s"] <= 2000.0 * 1.05 and state["target_steps"] > 2000  # its own full budget
+    assert ledger.wall_s("act.diverged-1") == spent and ledger.wall_s("act") == state["wall_s"]
+    assert (layout.run("act.diverged-1") / "state.json").is_file() and train_log(layout, "act.diverged-1").is_file()
+    assert any("set aside as act.diverged-1" in m for m in said)
+    [aside] = diverged_runs(layout, "act")
+    assert aside["run"] == "act.diverged-1" and aside["at_step"] == 100 and aside["changed_flags"] == fast
+
+    from lerobot_hiervla.study.report import write_report
+
+    (layout.data / "meta").mkdir(parents=True)
+    (layout.data / "meta" / "hiervla_demos.json").write_text(json.dumps({"episodes": [
+        {"episode_index": 0, "task_id": 0, "init_state_index": 10, "length": 100}]}))
+    res = write_report(Settings(policies=["act"], task_ids=[0]), layout, ledger, tmp_path / "results")
+    assert res["policies"]["act"]["diverged_runs"][0]["wall_s"] == spent
+    assert (f"- act.diverged-1: the training loss became non-finite at step 100 with --policy.optimizer_lr=3e-3; "
+            "set aside and trained again from zero with the flags under 'Changes from each policy's defaults' "
+            f"(its {spent:.0f} s are not charged to the new run).") in (tmp_path / "results" / "README.md").read_text()

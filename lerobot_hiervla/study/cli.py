@@ -36,7 +36,11 @@ class SettingsConflict(ValueError):
 
 
 def check_and_store_settings(s: Settings, layout: Layout) -> None:
-    """Refuse settings that contradict data, models or evaluations already in the workdir; then store them."""
+    """Refuse settings that contradict data, models or evaluations already in the workdir; then store them.
+    A policy's flags may change only while none of its runs exist, or when one diverged (it is trained again)."""
+    from lerobot_hiervla.study.divergence import divergence
+    from lerobot_hiervla.study.train import run_names
+
     if layout.settings.exists():
         old = json.loads(layout.settings.read_text())
         made = [(FROZEN_FOR_DATA, (layout.data / "meta").exists(), "recorded demonstrations"),
@@ -50,7 +54,7 @@ def check_and_store_settings(s: Settings, layout: Layout) -> None:
                         f"{layout.root}; use another --workdir or the same setting")
         for q in (q for q in KNOWN_POLICIES if layout.run(q).exists()):  # a trained policy's flags are frozen
             before, now = user_policy_flags(q, old.get("policy_flags", {})), user_policy_flags(q, s.policy_flags)
-            if before != now:
+            if before != now and not any(divergence(layout, run) for run in run_names(q)):  # diverged: retrained
                 raise SettingsConflict(
                     f"--policy-flag for {q}: {now or 'none'} conflicts with {before or 'none'} used to train it in "
                     f"{layout.root}; give the same --policy-flag options on every rerun (or use another --workdir)")

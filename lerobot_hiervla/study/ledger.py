@@ -58,6 +58,19 @@ class Ledger:
                 out.append(r)
         return out
 
+    def rename_run(self, old: str, new: str) -> None:
+        """Give run `old`'s records the name `new` (a diverged run set aside), rewriting the file atomically."""
+        if not self.path.exists():
+            return
+        lines = []
+        for line in self.path.read_text().splitlines():
+            try:
+                r = json.loads(line)
+            except json.JSONDecodeError:  # a line cut by a kill: dropped, as `records` skips it
+                continue
+            lines.append(json.dumps({**r, "run": new} if r.get("run") == old else r))
+        atomic_write_text(self.path, "".join(x + "\n" for x in lines))
+
     def wall_s(self, run: str, kinds=("calibrate", "train")) -> float:
         return sum(r["wall_s"] for r in self.records(run) if r.get("kind") in kinds)
 
@@ -78,6 +91,12 @@ class Ledger:
             self.add(**record)
         heartbeat.unlink()
         return record
+
+
+def log_segments(log: Path) -> list[str]:
+    """The outputs of a run's log segments, oldest first (each starts with a `$ <command>` line that
+    `run_logged` writes); [] for a log without one."""
+    return ["$ " + part for part in log.read_text().split("\n$ ")[1:]] if log.is_file() else []
 
 
 def run_logged(cmd: list[str], log: Path, env: dict, ledger: Ledger, record: dict, heartbeat: Path,

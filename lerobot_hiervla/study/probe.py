@@ -27,9 +27,9 @@ import shutil
 from pathlib import Path
 
 from lerobot_hiervla.atomic_io import atomic_write_text
-from lerobot_hiervla.study.ledger import Ledger, run_logged, tail
+from lerobot_hiervla.study.ledger import Ledger, log_segments, run_logged, tail
 from lerobot_hiervla.study.protocol import Layout, Settings, base_policy, bin_path, subprocess_env, train_flags
-from lerobot_hiervla.study.train import checkpoints, last_checkpoint, lerobot_train_command, log_segments
+from lerobot_hiervla.study.train import checkpoints, last_checkpoint, lerobot_train_command
 
 # The config fields that set a policy's learning rate (ACT's backbone has its own, set to the same value).
 LR_FIELDS = {"smolvla": ("optimizer_lr",), "act": ("optimizer_lr", "optimizer_lr_backbone"),

@@ -19,6 +19,7 @@ from lerobot_hiervla.study.probe import PROBE_FILE, per_policy
 from lerobot_hiervla.study.protocol import (
     ABLATIONS, CHANGES, EVAL_OVERRIDES, NAS_SWEEP, Layout, Settings, base_policy,
 )
+from lerobot_hiervla.study.divergence import diverged_runs
 from lerobot_hiervla.study.train import training_summary
 
 
@@ -115,7 +116,9 @@ def collect(s: Settings, layout: Layout, ledger: Ledger) -> dict:
         tr = training_summary(layout, ledger, p)
         ev = variant_results(layout, p, s.task_ids)
         res["policies"][p] = {"training": tr, "train_wall_s": round(sum(r["wall_s"] for r in tr.values()), 1),
-                              "train_steps": {k: v["steps"] for k, v in tr.items()}, "eval": ev}
+                              "train_steps": {k: v["steps"] for k, v in tr.items()}, "eval": ev,
+                              "diverged_runs": [{**d, "wall_s": round(ledger.wall_s(d["run"]), 1)}
+                                                for d in diverged_runs(layout, p)]}
         if not all(r["done"] for r in tr.values()):
             res["not_run"].append(f"{p}: training not finished")
         if ev["tasks_evaluated"] < len(s.task_ids):
@@ -227,6 +230,12 @@ def markdown(res: dict, s: Settings, layout: Layout) -> str:
                     lines.append(f"- {run}: cuts lost {t['refund_s']:.0f} s of training that is in no model (after "
                                  "its last checkpoint, or before its first); that time was given back and the run "
                                  "resumed from its checkpoint or started again (the wall-clock above includes it).")
+    for p, r in res["policies"].items():
+        for d in r.get("diverged_runs", []):
+            lines.append(f"- {d['run']}: the training loss became non-finite at step {d['at_step']} with "
+                         f"{' '.join(d['changed_flags']) or 'the flags not recorded'}; set aside and trained again "
+                         f"from zero with the flags under 'Changes from each policy's defaults' (its {d['wall_s']:.0f} s are "
+                         "not charged to the new run).")
     if res["nas_sweep"]:
         lines += ["", "## HierVLA, executed low-level steps per chunk (Table II style)", "",
                   "| n_action_steps | success % | episodes | VLM calls / ep |", "|---:|---:|---:|---:|"]

@@ -32,7 +32,8 @@ import time
 from pathlib import Path
 
 from lerobot_hiervla.atomic_io import atomic_write_text
-from lerobot_hiervla.study.ledger import Ledger, run_logged, tail
+from lerobot_hiervla.study.divergence import TrainingDiverged, divergence, first_non_finite, policy_args, train_log
+from lerobot_hiervla.study.ledger import Ledger, log_segments, run_logged, tail
 from lerobot_hiervla.study.protocol import (
     HIERVLA_STAGE1_SHARE, REPO_ID, Layout, Settings, base_policy, bin_path, hiervla_stage_flags,
     subprocess_env, train_flags, training_episodes,
@@ -114,12 +115,6 @@ def last_checkpoint(out: Path) -> Path | None:
     """`checkpoints/last/pretrained_model` once a checkpoint is complete."""
     last = out / "checkpoints" / "last" / "pretrained_model"
     return last if checkpoints(out) and (last / "train_config.json").is_file() else None
-
-
-def log_segments(log: Path) -> list[str]:
-    """The outputs of a run's log segments, oldest first (each starts with a `$ <command>` line that
-    `run_logged` writes); [] for a log without one."""
-    return ["$ " + part for part in log.read_text().split("\n$ ")[1:]] if log.is_file() else []
 
 
 def last_segment(log: Path) -> str:
@@ -206,6 +201,12 @@ class Trainer:
         out, heartbeat, state_path = run_dir / "train", run_dir / "segment.json", run_dir / "state.json"
         run_dir.mkdir(parents=True, exist_ok=True)
         self.ledger.close_open_segment(heartbeat)
+        diverged = divergence(self.L, name)
+        if diverged:
+            if diverged.get("flags") == policy_args(flags):  # the same flags would diverge again
+                raise TrainingDiverged(self._diverged_message(name, diverged))
+            self._set_aside(name, diverged)  # other flags (a lower learning rate): trained again from zero
+            run_dir.mkdir(parents=True)
         state = json.loads(state_path.read_text()) if state_path.exists() else {}
         times_path = run_dir / "checkpoint_times.json"
         ckpt_times = json.loads(times_path.read_text()) if times_path.exists() else {}
@@ -217,7 +218,8 @@ class Trainer:
             self.say(f"[train] {name}: done earlier ({state['steps_reached']} steps, {state['wall_s']:.0f}s), skipped")
             return state
         env = subprocess_env()
-        log = self.L.logs / f"train_{name.replace('/', '_')}.log"
+        log = train_log(self.L, name)
+        state.setdefault("flags", flags)
         fixed = self.s.fixed_steps
         calib = 5 if self.s.quick else CALIB_STEPS
 
@@ -236,8 +238,17 @@ class Trainer:
 
         def segment(cmd: list[str], kind: str, deadline: float | None, stop_when=None):
             spent = self.ledger.wall_s(name)
+            def stop() -> bool:  # a non-finite loss ends the run: training on from nan weights only spends budget
+                return first_non_finite(log) is not None or bool(stop_when and stop_when())
+
             rec = run_logged(cmd, log, env, self.ledger, {"run": name, "kind": kind}, heartbeat, deadline,
-                             progress(spent, time.time()), stop_when=stop_when)
+                             progress(spent, time.time()), stop_when=stop)
+            found = first_non_finite(log)
+            if found is not None:
+                state["diverged"] = {"at_step": found[0], "flags": policy_args(flags),
+                                     "last_checkpoint": max(checkpoints(out), default=0)}
+                save_state()
+                raise TrainingDiverged(self._diverged_message(name, state["diverged"]))
             if rec["returncode"] != 0 and not (rec["stopped_at_deadline"] or rec["stopped_early"]):
                 raise RuntimeError(f"lerobot-train failed for {name} (exit {rec['returncode']}); log {log}:\n"
                                    + tail(log))
@@ -313,6 +324,27 @@ class Trainer:
         save_state()
         self.say(f"[train] {name}: finished by {reason}: {state['steps_reached']} steps in {state['wall_s']:.0f}s")
         return state
+
+    def _diverged_message(self, name: str, diverged: dict) -> str:
+        return (f"{name}: the training loss became non-finite at step {diverged['at_step']} with flags "
+                f"{diverged.get('flags') or '(not recorded)'}; the run was stopped there and is not evaluated. "
+                f"Train it again from zero with other flags for {name.split('/')[0]}, e.g. a lower learning rate "
+                "(--policy-flag POLICY=--policy.optimizer_lr=...): the diverged run is then kept as "
+                f"{self.L.run(name)}.diverged-<k> and its time is not charged to the new run.")
+
+    def _set_aside(self, name: str, diverged: dict) -> None:
+        """Move a diverged run out of the way (folder, log, ledger records) as `<name>.diverged-<k>`. The ledger
+        is renamed first: a kill before the folder moves leaves a run that is set aside again, no record lost."""
+        k = 1
+        while self.L.run(f"{name}.diverged-{k}").exists():
+            k += 1
+        aside = f"{name}.diverged-{k}"
+        self.ledger.rename_run(name, aside)
+        if train_log(self.L, name).is_file():
+            train_log(self.L, name).rename(train_log(self.L, aside))
+        self.L.run(name).rename(self.L.run(aside))
+        self.say(f"[train] {name}: diverged at step {diverged['at_step']} with {diverged.get('flags')}; set aside as "
+                 f"{aside}, trained again from zero with the flags given now")
 
     def _fit_plan_at_resume(self, name, state, step_now, remaining_s, save_state) -> int:
         """The target steps for a segment about to resume at `step_now` with `remaining_s` of budget: a plan
@@ -399,7 +431,8 @@ class Trainer:
             return
         state["refund_s"] = round(state.get("refund_s", 0.0) + cut, 1)
         state.setdefault("refunded_segments", []).append(seg)
-        msg = f"[train] {name}: a cut ({kind}) lost {cut:.0f}s of training after step {step_now}'s checkpoint; given back"
+        where = f"after step {step_now}'s checkpoint" if step_now else "before the run's first checkpoint (it starts again)"
+        msg = f"[train] {name}: a cut ({kind}) lost {cut:.0f}s of training {where}; given back"
         if kind == "deadline" and state.get("target_steps"):
             state["deadline_refunds"] = state.get("deadline_refunds", 0) + 1
             pace = checkpoint_pace(ckpt_times) or state.get("measured_step_s") or state["per_step_s"]
@@ -429,11 +462,15 @@ def final_run_dir(layout: Layout, policy: str) -> Path:
     return (layout.run(policy) / sub / "train") if sub else layout.run(policy) / "train"
 
 
+def run_names(policy: str) -> list[str]:
+    """The training runs of `policy`, in order (HierVLA's two stages; one run for the others)."""
+    return [f"{policy}/stage1", f"{policy}/stage2"] if base_policy(policy) == "hiervla" else [policy]
+
+
 def training_summary(layout: Layout, ledger: Ledger, policy: str) -> dict:
     """Steps reached and wall seconds per run of `policy` (from the run states and the ledger)."""
-    names = [f"{policy}/stage1", f"{policy}/stage2"] if base_policy(policy) == "hiervla" else [policy]
     out = {}
-    for n in names:
+    for n in run_names(policy):
         sp = layout.run(n) / "state.json"
         st = json.loads(sp.read_text()) if sp.exists() else {}
         out[n] = {"done": bool(st.get("done")), "steps": st.get("steps_reached"), "target_steps": st.get("target_steps"),
