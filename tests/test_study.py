@@ -251,3 +251,32 @@ def test_policy_flags_reach_their_policy_and_cannot_change_once_trained(tmp_path
     same_plus_act, _ = settings_from_args(["--policy-flag", "smolvla=--policy.optimizer_lr=1e-3",
                                            "--policy-flag", "act=--policy.optimizer_lr=1e-4"])
     check_and_store_settings(same_plus_act, layout)  # ACT and HierVLA are not trained yet: their flags may change
+
+
+def test_diffusion_policy_warms_its_learning_rate_up_within_a_budget_sized_run(tmp_path):
+    """At the study's budget Diffusion Policy trains ~500 steps: under LeRobot's default 500-step warmup the
+    rate would still be climbing at the last step (no cosine decay at all); the study's warmup reaches the set
+    rate early and leaves the run its cosine decay."""
+    import torch
+    from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+
+    from lerobot_hiervla.study.protocol import Layout, Settings, train_flags
+
+    [flag] = [f for f in train_flags("diffusion", Settings(), Layout(tmp_path))
+              if f.startswith("--policy.scheduler_warmup_steps=")]
+
+    def lr_per_step(cfg, steps=480):
+        opt = torch.optim.Adam([torch.nn.Parameter(torch.zeros(1))], lr=cfg.optimizer_lr)
+        sched, lrs = cfg.get_scheduler_preset().build(opt, num_training_steps=steps), []
+        for _ in range(steps):
+            lrs.append(opt.param_groups[0]["lr"])
+            opt.step()
+            sched.step()
+        return lrs
+
+    study = DiffusionConfig(scheduler_warmup_steps=int(flag.split("=")[1]))
+    lrs = lr_per_step(study)
+    assert max(lrs) == pytest.approx(study.optimizer_lr, rel=0.01) and lrs.index(max(lrs)) <= 60
+    assert lrs[-1] < 0.01 * study.optimizer_lr  # decayed by the end
+    default = lr_per_step(DiffusionConfig())
+    assert max(default) < study.optimizer_lr and default[-1] == max(default)  # still warming up at the end

@@ -165,6 +165,10 @@ TINY_PEER_FLAGS = {
     "smolvla": ["--policy.chunk_size=10", "--policy.n_action_steps=10"],
 }
 
+# Diffusion Policy's LR warmup: about a tenth of the ~500 steps 120 CPU-minutes buy it on a 2-core CPU (the cap
+# HierVLA's schedule puts on its own warmup).
+DIFFUSION_WARMUP_STEPS = 50
+
 # Every change to a policy's defaults, with its reason (printed in the report).
 CHANGES = {
     "all": [
@@ -198,6 +202,10 @@ CHANGES = {
     "diffusion": [
         ("--policy.pretrained_backbone_weights=null", "offline: the ImageNet ResNet-18 weights cannot be downloaded"),
         ("--policy.crop_shape only when the image is smaller than 84 px (0.875 x size)", "the crop must fit the image"),
+        (f"--policy.scheduler_warmup_steps={DIFFUSION_WARMUP_STEPS} (default 500)",
+         "the budget: 120 CPU-minutes buy ~500-1500 steps; under the default warmup the rate would still be "
+         "climbing at the end of a ~500-step run, with none of its cosine decay. Diffusers' cosine schedule does "
+         "not shrink its warmup to the run as LeRobot's own schedule does for SmolVLA"),
         ("evaluation with DDIM, 10 denoising steps (training unchanged)",
          "DDPM-100 costs ~29 s per chunk on this CPU, ~15 h for the study's evaluation; DDIM-10 ~2.8 s"),
     ],
@@ -253,7 +261,8 @@ def _study_flags(policy: str, settings: Settings, layout: Layout) -> list[str]:
     if kind == "act":
         return ["--policy.type=act", "--policy.pretrained_backbone_weights=null", *common]
     if kind == "diffusion":
-        flags = ["--policy.type=diffusion", "--policy.pretrained_backbone_weights=null", *common]
+        flags = ["--policy.type=diffusion", "--policy.pretrained_backbone_weights=null",
+                 f"--policy.scheduler_warmup_steps={DIFFUSION_WARMUP_STEPS}", *common]
         if settings.image_size < 84:
             c = int(0.875 * settings.image_size) // 4 * 4
             flags.append(f"--policy.crop_shape=[{c},{c}]")
