@@ -11,8 +11,8 @@ the default. Scores compare the learning rates of one policy, never two policies
 A probe run saves a checkpoint every quarter of its steps (only the newest is kept). A cut run resumes from
 it with `lerobot-train --resume=true`, whose data order continues sample-exactly, and its score joins the
 losses each segment logged up to where the next one resumed (`segments` in `plan.json`), so a cut run
-scores as if it had not been cut. A run that logs a nan/inf loss is stopped there (diverged). A Diffusion Policy run is ~95 minutes on a 2-core CPU: without this, a
-run cut near its end would start again from zero.
+scores as if it had not been cut. A run that logs a nan/inf loss is stopped there (diverged). A Diffusion
+Policy run is ~95 minutes on a 2-core CPU: without this, a run cut near its end would start again from zero.
 
 HierVLA trains in two stages from one command; its learning rates (`--policy.skill_stage_lr`,
 `--policy.control_stage_lr`) are not probed here.
