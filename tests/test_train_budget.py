@@ -48,22 +48,28 @@ def _checkpoint(out, step):  # laid out as lerobot-train writes one
 
 def simulated_lerobot_train(out, clock, before=None, loss=lambda step: 0.5):
     """A fake `run_logged(lerobot-train ...)` that takes simulated time: 30 s of start-up, then 0.5 s per step
-    from the newest checkpoint in `out` to `--steps` (each logging `loss(step)`; `stop_when` is asked every
+    from the newest checkpoint in `out` to `--steps` (every `--log_freq` steps a line with `loss(step)`, printed
+    as lerobot-train prints it; `stop_when` is asked every
     10 steps, as `run_logged` asks it after each heartbeat), then a checkpoint there. `before(record, heartbeat)`
     runs first and returns extra seconds the segment spent (a cache build), or raises (the study was stopped)."""
     from lerobot_hiervla.study import train as train_mod
+
+    from lerobot.utils.utils import format_big_number
 
     def fake(cmd, log, env, ledger, record, heartbeat, deadline=None, progress=None, stop_when=None, **_):
         log.parent.mkdir(parents=True, exist_ok=True)
         extra = before(record, heartbeat) if before else 0.0
         steps = int(next(a for a in cmd if a.startswith("--steps=")).split("=")[1])
+        log_freq = int(next(a for a in cmd if a.startswith("--log_freq=")).split("=")[1])
         start_step = step = max(train_mod.checkpoints(out), default=0)
         early = False
         with open(log, "a", buffering=1) as f:
             f.write(f"\n$ {' '.join(map(str, cmd))}\n")
             while step < steps and not early:
                 step += 1
-                f.write(f"step:{step} smpl:{16 * step} loss:{loss(step):.3f} updt_s:0.480 data_s:0.020\n")
+                if step % log_freq == 0:  # as lerobot-train prints it: step:1K from step 1000 on
+                    f.write(f"step:{format_big_number(step)} smpl:{format_big_number(16 * step)} "
+                            f"loss:{loss(step):.3f} updt_s:0.480 data_s:0.020\n")
                 early = stop_when is not None and step % 10 == 0 and stop_when()
         wall = extra + 30.0 + (step - start_step) * 0.5
         clock[0] += wall - extra
@@ -322,15 +328,37 @@ def test_a_calibration_cut_before_the_first_checkpoint_is_given_back_whole(tmp_p
     assert state["wall_s"] == pytest.approx(200.0 + calib_wall + 30.0 + (state["target_steps"] - CALIB_STEPS) * 0.5)
 
 
-def test_a_run_whose_loss_goes_nan_is_stopped_and_trained_again_only_with_other_flags(tmp_path, monkeypatch):
-    """The loss goes nan at step 100 under lr 3e-3: the run stops there (not at its last step) and says so; a
-    rerun with the same flags refuses to train; one with a lower learning rate sets the diverged run aside
-    (folder, log, ledger records) and trains from zero on a budget that does not pay for the diverged one."""
+def test_the_nan_watch_reads_only_what_the_log_appends_and_steps_print_as_lerobot_prints_them(tmp_path):
+    from lerobot.utils.utils import format_big_number
+    from lerobot_hiervla.study.divergence import NonFiniteWatch, first_non_finite, logged_step, printed_step
+
+    log = tmp_path / "train.log"
+    log.write_text("\n$ lerobot-train --policy.optimizer_lr=3e-3\nstep:10 loss:nan\n")  # before the watch: not its
+    watch = NonFiniteWatch(log)
+    assert not watch()
+    with log.open("a") as f:
+        f.write("\n$ lerobot-train --resume=true\nstep:1K smpl:16K flow_loss:nan loss:0.500\nstep:1K loss:na")
+    assert not watch() and watch.offset == log.stat().st_size  # a sub-loss is not the loss; a half line waits
+    with log.open("a") as f:
+        f.write("n grdn:1.0\n")
+    assert watch() and watch.index == 1 and watch.offset == log.stat().st_size
+    assert logged_step(1005, 10, watch.index) == 1020  # resumed at 1005: its losses are those of 1010, 1020, ...
+    assert [printed_step(f"step:{format_big_number(n)} smpl:1") for n in (740, 1230, 2600)] == [740, 1000, 3000]
+    assert first_non_finite(log) == (10, ["--policy.optimizer_lr=3e-3"])
+
+
+@pytest.mark.parametrize("nan_from", [100, 1225])
+def test_a_run_whose_loss_goes_nan_is_stopped_and_trained_again_only_with_other_flags(tmp_path, monkeypatch, nan_from):
+    """The loss goes nan at step `nan_from` under lr 3e-3: the run stops there (not at its last step) and says
+    so, with the exact step (LeRobot's log shows `step:1K` at 1225); a rerun with the same flags refuses to
+    train; one with a lower learning rate sets the diverged run aside (folder, log, ledger records) and trains
+    from zero on a budget that does not pay for the diverged one."""
     from lerobot_hiervla.study import train as train_mod
     from lerobot_hiervla.study.cli import SettingsConflict, check_and_store_settings, settings_from_args
     from lerobot_hiervla.study.ledger import Ledger
     from lerobot_hiervla.study.protocol import Layout, Settings
     from lerobot_hiervla.study.divergence import TrainingDiverged, diverged_runs, divergence, train_log
+    from lerobot_hiervla.study.report import write_report
     from lerobot_hiervla.study.train import Trainer
 
     clock = [10_000.0]
@@ -338,15 +366,15 @@ def test_a_run_whose_loss_goes_nan_is_stopped_and_trained_again_only_with_other_
     layout, ledger = Layout(tmp_path / "wd"), Ledger(tmp_path / "ledger.jsonl")
     out, fast, slow = layout.run("act") / "train", ["--policy.optimizer_lr=3e-3"], ["--policy.optimizer_lr=1e-3"]
     monkeypatch.setattr(train_mod, "run_logged", simulated_lerobot_train(
-        out, clock, loss=lambda step: float("nan") if step >= 100 else 0.5))
+        out, clock, loss=lambda step: float("nan") if step >= nan_from else 0.5))
     check_and_store_settings(settings_from_args(["--policy-flag", f"act={fast[0]}"])[0], layout)
-    with pytest.raises(TrainingDiverged, match=r"act: the training loss became non-finite at step 100 with flags "
+    with pytest.raises(TrainingDiverged, match=rf"act: the training loss became non-finite at step {nan_from} with flags "
                                                r"\['--policy.optimizer_lr=3e-3'\]"):
         Trainer(Settings(), layout, ledger, say=lambda m: None).run("act", fast, 2000.0)
     state = json.loads((layout.run("act") / "state.json").read_text())
-    assert state["diverged"] == {"at_step": 100, "flags": fast, "last_checkpoint": 40} and not state.get("done")
+    assert state["diverged"] == {"at_step": nan_from, "flags": fast, "last_checkpoint": 40} and not state.get("done")
     assert ledger.records("act")[-1]["stopped_early"]  # stopped at the nan, not trained on to its planned end
-    assert divergence(layout, "act")["at_step"] == 100
+    assert divergence(layout, "act")["at_step"] == nan_from
     spent = ledger.wall_s("act")
     with pytest.raises(TrainingDiverged):  # the same flags again: nothing trains
         Trainer(Settings(), layout, ledger, say=lambda m: None).run("act", fast, 2000.0)
@@ -367,15 +395,22 @@ def test_a_run_whose_loss_goes_nan_is_stopped_and_trained_again_only_with_other_
     assert (layout.run("act.diverged-1") / "state.json").is_file() and train_log(layout, "act.diverged-1").is_file()
     assert any("set aside as act.diverged-1" in m for m in said)
     [aside] = diverged_runs(layout, "act")
-    assert aside["run"] == "act.diverged-1" and aside["at_step"] == 100 and aside["changed_flags"] == fast
-
-    from lerobot_hiervla.study.report import write_report
-
+    assert aside["run"] == "act.diverged-1" and aside["at_step"] == nan_from and aside["changed_flags"] == fast
+    replacement = layout.run("act") / "state.json"
+    kept = replacement.read_text()
+    replacement.unlink()  # as between the set-aside and the new run's first state: which flags changed is unknown
+    assert diverged_runs(layout, "act")[0]["changed_flags"] is None
     (layout.data / "meta").mkdir(parents=True)
     (layout.data / "meta" / "hiervla_demos.json").write_text(json.dumps({"episodes": [
         {"episode_index": 0, "task_id": 0, "init_state_index": 10, "length": 100}]}))
+    write_report(Settings(policies=["act"], task_ids=[0]), layout, ledger, tmp_path / "early")
+    assert (f"- act.diverged-1: the training loss became non-finite at step {nan_from} with --policy.optimizer_lr=3e-3; "
+            "set aside and to be trained again from zero with other flags (that run has not started yet)"
+            ) in (tmp_path / "early" / "README.md").read_text()
+    replacement.write_text(kept)
+
     res = write_report(Settings(policies=["act"], task_ids=[0]), layout, ledger, tmp_path / "results")
     assert res["policies"]["act"]["diverged_runs"][0]["wall_s"] == spent
-    assert (f"- act.diverged-1: the training loss became non-finite at step 100 with --policy.optimizer_lr=3e-3; "
+    assert (f"- act.diverged-1: the training loss became non-finite at step {nan_from} with --policy.optimizer_lr=3e-3; "
             "set aside and trained again from zero with the flags under 'Changes from each policy's defaults' "
             f"(its {spent:.0f} s are not charged to the new run).") in (tmp_path / "results" / "README.md").read_text()

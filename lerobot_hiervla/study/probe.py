@@ -22,11 +22,11 @@ from __future__ import annotations
 
 import json
 import math
-import re
 import shutil
 from pathlib import Path
 
 from lerobot_hiervla.atomic_io import atomic_write_text
+from lerobot_hiervla.study.divergence import NonFiniteWatch, first_non_finite_index, loss_values
 from lerobot_hiervla.study.ledger import Ledger, log_segments, run_logged, tail
 from lerobot_hiervla.study.protocol import Layout, Settings, base_policy, bin_path, subprocess_env, train_flags
 from lerobot_hiervla.study.train import checkpoints, last_checkpoint, lerobot_train_command
@@ -61,11 +61,6 @@ def lr_flags(policy: str, lr: float) -> list[str]:
     return [f"--policy.{f}={lr_label(lr)}" for f in LR_FIELDS[policy]]
 
 
-def segment_losses(text: str) -> list[float]:
-    """The `loss:` values a log segment printed, in order (one per --log_freq steps; nan/inf kept)."""
-    return [float(x) for x in re.findall(r"\bloss:(-?[\d.]+(?:e[-+]?\d+)?|nan|inf|-inf)\b", text)]
-
-
 def logged_losses(log: Path, segments: list[dict]) -> list[float]:
     """The losses of one probe run at steps LOG_FREQ, 2 LOG_FREQ, ..., joined over the log segments it ran
     in. `segments`: [{"log_index", "start_step"}, ...] in order; a segment counts up to the step the next one
@@ -74,25 +69,23 @@ def logged_losses(log: Path, segments: list[dict]) -> list[float]:
     texts = log_segments(log)
     out: list[float] = []
     for seg, nxt in zip(segments, [*segments[1:], None]):
-        losses = segment_losses(texts[seg["log_index"]]) if seg["log_index"] < len(texts) else []
+        losses = loss_values(texts[seg["log_index"]]) if seg["log_index"] < len(texts) else []
         out += losses if nxt is None else losses[:(nxt["start_step"] - seg["start_step"]) // LOG_FREQ]
     return out
 
 
 def score(losses: list[float]) -> dict:
-    """Mean of the last quarter of the logged losses; a non-finite loss anywhere marks the run diverged."""
+    """Mean of the last quarter of the logged losses; a non-finite loss anywhere marks the run diverged, and
+    `non_finite_at_step` says where (the losses are those of steps LOG_FREQ, 2 LOG_FREQ, ...)."""
     tail_n = max(1, len(losses) // 4)
     last = losses[-tail_n:]
-    diverged = any(not math.isfinite(x) for x in losses)
+    first_bad = first_non_finite_index(losses)
     final = losses[-1] if losses and math.isfinite(losses[-1]) else None  # JSON has no nan
-    return {"loss_last_quarter": None if diverged or not last else round(sum(last) / len(last), 4),
-            "final_loss": final, "logged": len(losses), "diverged": diverged}
-
-
-def diverged_so_far(log: Path, segments: list[dict]) -> bool:
-    """Whether the run has logged a nan/inf loss: the probe then stops it, since training on from non-finite
-    weights only spends the CPU, and the run scores as diverged either way."""
-    return any(not math.isfinite(x) for x in logged_losses(log, segments))
+    out = {"loss_last_quarter": None if first_bad is not None or not last else round(sum(last) / len(last), 4),
+           "final_loss": final, "logged": len(losses), "diverged": first_bad is not None}
+    if first_bad is not None:
+        out["non_finite_at_step"] = (first_bad + 1) * LOG_FREQ
+    return out
 
 
 def probe_save_freq(steps: int) -> int:
@@ -204,9 +197,10 @@ class Prober:
             self.say(f"[probe] {policy} lr {lr_label(lr)}: resume at step {segment['start_step']}/{steps}")
         run_dir.mkdir(parents=True, exist_ok=True)
         atomic_write_text(plan_path, json.dumps(plan, indent=1))
+        # A nan/inf loss stops the run: training on from non-finite weights only spends the CPU, and the run
+        # scores as diverged either way. The earlier segments stopped at theirs, so only this one is watched.
         rec = run_logged(cmd, log, subprocess_env(), self.ledger, {"run": name, "kind": "probe"}, heartbeat,
-                         progress=lambda: keep_newest_checkpoint(out_dir),
-                         stop_when=lambda: diverged_so_far(log, plan["segments"]))
+                         progress=lambda: keep_newest_checkpoint(out_dir), stop_when=NonFiniteWatch(log))
         segment["wall_s"] = rec["wall_s"]
         atomic_write_text(plan_path, json.dumps(plan, indent=1))
         if rec["returncode"] != 0 and not rec["stopped_early"]:
@@ -214,8 +208,6 @@ class Prober:
         result = {"lr": lr, "steps": steps, "wall_s": round(sum(s.get("wall_s", 0.0) for s in plan["segments"]), 1),
                   "segments": len(plan["segments"]), **score(logged_losses(log, plan["segments"]))}
         if rec["stopped_early"]:  # diverged: what it would log from non-finite weights cannot change its score
-            losses = logged_losses(log, plan["segments"])
-            result["non_finite_at_step"] = next(i + 1 for i, x in enumerate(losses) if not math.isfinite(x)) * LOG_FREQ
             self.say(f"[probe] {policy} lr {lr_label(lr)}: non-finite loss at step {result['non_finite_at_step']}; "
                      "stopped there (diverged)")
         elif result["logged"] != steps // LOG_FREQ:

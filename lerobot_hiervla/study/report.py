@@ -232,9 +232,12 @@ def markdown(res: dict, s: Settings, layout: Layout) -> str:
                                  "resumed from its checkpoint or started again (the wall-clock above includes it).")
     for p, r in res["policies"].items():
         for d in r.get("diverged_runs", []):
+            changed = d["changed_flags"]
+            flags = " ".join(d.get("flags") or []) if changed is None else " ".join(changed)
+            again = ("to be trained again from zero with other flags (that run has not started yet)" if changed is None
+                     else "trained again from zero with the flags under 'Changes from each policy's defaults'")
             lines.append(f"- {d['run']}: the training loss became non-finite at step {d['at_step']} with "
-                         f"{' '.join(d['changed_flags']) or 'the flags not recorded'}; set aside and trained again "
-                         f"from zero with the flags under 'Changes from each policy's defaults' (its {d['wall_s']:.0f} s are "
+                         f"{flags or 'the flags not recorded'}; set aside and {again} (its {d['wall_s']:.0f} s are "
                          "not charged to the new run).")
     if res["nas_sweep"]:
         lines += ["", "## HierVLA, executed low-level steps per chunk (Table II style)", "",

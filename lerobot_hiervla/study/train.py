@@ -32,7 +32,9 @@ import time
 from pathlib import Path
 
 from lerobot_hiervla.atomic_io import atomic_write_text
-from lerobot_hiervla.study.divergence import TrainingDiverged, divergence, first_non_finite, policy_args, train_log
+from lerobot_hiervla.study.divergence import (
+    NonFiniteWatch, TrainingDiverged, divergence, logged_step, policy_args, train_log,
+)
 from lerobot_hiervla.study.ledger import Ledger, log_segments, run_logged, tail
 from lerobot_hiervla.study.protocol import (
     HIERVLA_STAGE1_SHARE, REPO_ID, Layout, Settings, base_policy, bin_path, hiervla_stage_flags,
@@ -236,17 +238,19 @@ class Trainer:
                 return max(checkpoints(out), default=0)
             return beat
 
-        def segment(cmd: list[str], kind: str, deadline: float | None, stop_when=None):
+        def segment(cmd: list[str], kind: str, deadline: float | None, start_step: int, log_freq: int,
+                    stop_when=None):
             spent = self.ledger.wall_s(name)
+            watch = NonFiniteWatch(log)  # this segment's output: the earlier ones were checked when they ran
+
             def stop() -> bool:  # a non-finite loss ends the run: training on from nan weights only spends budget
-                return first_non_finite(log) is not None or bool(stop_when and stop_when())
+                return watch() or bool(stop_when and stop_when())
 
             rec = run_logged(cmd, log, env, self.ledger, {"run": name, "kind": kind}, heartbeat, deadline,
                              progress(spent, time.time()), stop_when=stop)
-            found = first_non_finite(log)
-            if found is not None:
-                state["diverged"] = {"at_step": found[0], "flags": policy_args(flags),
-                                     "last_checkpoint": max(checkpoints(out), default=0)}
+            if watch():
+                state["diverged"] = {"at_step": logged_step(start_step, log_freq, watch.index),
+                                     "flags": policy_args(flags), "last_checkpoint": max(checkpoints(out), default=0)}
                 save_state()
                 raise TrainingDiverged(self._diverged_message(name, state["diverged"]))
             if rec["returncode"] != 0 and not (rec["stopped_at_deadline"] or rec["stopped_early"]):
@@ -295,9 +299,10 @@ class Trainer:
                     state["calibration_started_unix"] = time.time()  # caches built after it are its one-off cost
                 save_state()
                 self.say(f"[train] {name}: start ({'fixed ' + str(fixed) if fixed else 'calibration'} steps)")
-                segment([*base, f"--steps={first}", f"--save_freq={save_freq}",
-                         f"--log_freq={LOG_FREQ if fixed else 1}"], "train" if fixed else "calibrate",
-                        None if fixed else deadline + 120)  # calibration may overrun a tiny budget
+                log_freq = LOG_FREQ if fixed else 1
+                segment([*base, f"--steps={first}", f"--save_freq={save_freq}", f"--log_freq={log_freq}"],
+                        "train" if fixed else "calibrate",
+                        None if fixed else deadline + 120, 0, log_freq)  # calibration may overrun a tiny budget
                 continue
             if not fixed:
                 target = self._fit_plan_at_resume(name, state, step_now, remaining, save_state)
@@ -311,7 +316,7 @@ class Trainer:
                 save_state()
             segment([bin_path("lerobot-train"), "--resume=true", f"--config_path={last / 'train_config.json'}",
                      f"--steps={target}", f"--save_freq={save_freq}", f"--log_freq={LOG_FREQ}"],
-                    "train", deadline, check)
+                    "train", deadline, step_now, LOG_FREQ, check)
             prune_extra_checkpoints(out, state)
             save_state()
 
