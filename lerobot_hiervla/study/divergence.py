@@ -77,8 +77,8 @@ class NonFiniteWatch:
                 f.seek(self.offset)
                 chunk = f.read()
             self.offset += len(chunk)
-            *lines, self.pending = (self.pending + chunk).split(b"\n")  # a half-written line waits for the rest
-            losses = loss_values(b"\n".join(lines).decode(errors="replace"))
+            complete, _, self.pending = (self.pending + chunk).rpartition(b"\n")  # a half line waits for its end
+            losses = loss_values(complete.decode(errors="replace"))
             found = first_non_finite_index(losses)
             self.index = None if found is None else self.seen + found
             self.seen += len(losses)
