@@ -89,6 +89,28 @@ class FakeTrain:
         last.symlink_to(d.name)
 
 
+class FakeReplay:
+    """Stands in for `replay_actions` (a real policy and dataset): reads the learning rate from the fake
+    checkpoint; the rates in `collapsed` give an arm error above zero motion's. `calls`: (lr, step, allowed)."""
+
+    def __init__(self):
+        self.collapsed, self.calls = set(), []
+
+    def __call__(self, model, repo_id, root, *, episodes_per_task, frames, allowed_episodes=None, say=None):
+        lr = json.loads((Path(model) / "train_config.json").read_text())["lr"]
+        self.calls.append((lr, int(Path(model).parent.name), allowed_episodes))
+        arm = 0.2 if lr in self.collapsed else 0.05
+        return {"frames": frames, "episodes_per_task": episodes_per_task, "arm_err": arm, "zero_motion_err": 0.1,
+                "gripper_sign_agree": 0.5, "beats_zero_motion": arm < 0.1, "per_task": {}}
+
+
+@pytest.fixture(autouse=True)
+def fake_replay(monkeypatch) -> FakeReplay:
+    fake = FakeReplay()
+    monkeypatch.setattr(probe_mod, "replay_actions", fake)
+    return fake
+
+
 def recorded_data(root: Path, frames_per_episode: int = 1000) -> Layout:
     layout = Layout(root)
     (layout.data / "meta").mkdir(parents=True)
@@ -128,7 +150,7 @@ def test_the_learning_rate_probe_adds_the_default_scores_late_losses_and_reruns_
     assert json.loads((layout.root / "probe.json").read_text()) == out
     assert not any((layout.root / "probe" / "act" / lr / "train").exists() for lr in runs)  # nothing left behind
     table = "\n".join(probe_table(out))
-    assert "| act | 400 | 1e-4 (lowest) |" in table and "| act | 400 | 1e-3 | diverged |" in table
+    assert "| act | 400 | 1e-4 (chosen) |" in table and "| act | 400 | 1e-3 | diverged |" in table
 
     fake.calls.clear()
     probe_mod.Prober(settings, layout, ledger, said.append).run_all()
@@ -204,5 +226,76 @@ def test_each_policy_keeps_its_own_probe_step_count_and_choice(tmp_path, monkeyp
     assert out["suggested_flags"] == ["act=--policy.optimizer_lr=3e-4", "act=--policy.optimizer_lr_backbone=3e-4",
                                       "diffusion=--policy.optimizer_lr=3e-4"]
     table = "\n".join(probe_table(out))
-    assert "| act | 400 | 3e-4 (lowest) |" in table and "| diffusion | 200 | 3e-4 (lowest) |" in table
+    assert "| act | 400 | 3e-4 (chosen) |" in table and "| diffusion | 200 | 3e-4 (chosen) |" in table
     assert "| diffusion | 200 | 1e-4 |" in table
+
+
+def test_a_rate_whose_replay_does_not_beat_zero_motion_is_not_chosen(tmp_path, monkeypatch, fake_replay):
+    """The lowest loss belongs to a collapsed model (its replay is no better than zero motion): the next-lowest
+    finite rate is chosen, the rejected one is reported; with every rate collapsed nothing is chosen."""
+    fake = FakeTrain(lambda lr, step: abs(math.log10(lr) + 3) + 10.0 / step)  # lowest loss at 1e-3
+    monkeypatch.setattr(probe_mod, "run_logged", fake)
+    layout, ledger, said = recorded_data(tmp_path / "wd"), Ledger(tmp_path / "ledger.jsonl"), []
+    fake_replay.collapsed = {1e-3}
+    settings = Settings(policies=["act"], probe_lrs=[1e-4, 1e-3], probe_steps=200, batch_size=16)
+    out = probe_mod.Prober(settings, layout, ledger, said.append).run_all()
+    runs = out["runs"]["act"]
+    assert runs["1e-3"]["loss_last_quarter"] < runs["1e-4"]["loss_last_quarter"] < runs["1e-5"]["loss_last_quarter"]
+    assert out["best"] == {"act": "1e-4"}
+    assert sorted((lr, step) for lr, step, _ in fake_replay.calls) == [(1e-5, 200), (1e-4, 200), (1e-3, 200)]
+    assert all(allowed is None for *_, allowed in fake_replay.calls)  # no validation split: training episodes
+    assert runs["1e-3"]["replay"]["beats_zero_motion"] is False and runs["1e-3"]["replay"]["on"].startswith("training")
+    assert any(m.startswith("[probe] act lr 1e-3: score") and "not below zero motion's 0.1: not chosen" in m
+               for m in said)
+    table = "\n".join(probe_table(out))
+    assert "| act | 200 | 1e-4 (chosen) |" in table and "0.2 / 0.1 (no better than zero motion)" in table
+    assert not any((layout.root / "probe" / "act" / lr / "train").exists() for lr in runs)
+
+    fake_replay.collapsed = {1e-5, 1e-4, 1e-3}
+    for lr in ("1e-5", "1e-4", "1e-3"):
+        (layout.root / "probe" / "act" / f"lr{lr}" / "result.json").unlink()
+    said.clear()
+    out = probe_mod.Prober(settings, layout, ledger, said.append).run_all()
+    assert "act" not in out["best"] and out["suggested_flags"] == []
+    assert "[probe] act: no learning rate's model beat zero motion in the replay at 200 steps; probe longer " \
+           "(--probe-steps) or at other rates" in said
+
+
+def test_a_probe_cut_between_scoring_and_replay_only_replays(tmp_path, monkeypatch, fake_replay):
+    fake = FakeTrain(lambda lr, step: 1.0 + 10.0 / step)
+    monkeypatch.setattr(probe_mod, "run_logged", fake)
+    layout, ledger = recorded_data(tmp_path / "wd"), Ledger(tmp_path / "ledger.jsonl")
+    settings = Settings(policies=["act"], probe_lrs=[1e-5], probe_steps=200, batch_size=16, val_episodes=3)
+
+    def killed(*_a, **_k):
+        raise KeyboardInterrupt("the study was killed during the replay")
+
+    monkeypatch.setattr(probe_mod, "replay_actions", killed)
+    with pytest.raises(KeyboardInterrupt):
+        probe_mod.Prober(settings, layout, ledger, print).run_all()
+    run = layout.root / "probe" / "act" / "lr1e-5"
+    assert (run / "scored.json").is_file() and not (run / "result.json").exists() and (run / "train").is_dir()
+
+    monkeypatch.setattr(probe_mod, "replay_actions", fake_replay)
+    fake.calls.clear()
+    out = probe_mod.Prober(settings, layout, ledger, print).run_all()
+    assert fake.calls == []  # not trained again
+    assert fake_replay.calls == [(1e-5, 200, {7, 8, 9})]  # the last 3 episodes of the task: held out of training
+    assert out["runs"]["act"]["1e-5"]["replay"]["on"].startswith("validation")
+    assert out["best"] == {"act": "1e-5"}
+    assert not (run / "scored.json").exists() and not (run / "train").exists()
+
+
+def test_a_probe_result_from_before_the_replay_is_judged_on_its_score(tmp_path, monkeypatch):
+    fake = FakeTrain(lambda lr, step: abs(math.log10(lr) + 4) + 10.0 / step)
+    monkeypatch.setattr(probe_mod, "run_logged", fake)
+    layout, ledger, said = recorded_data(tmp_path / "wd"), Ledger(tmp_path / "ledger.jsonl"), []
+    settings = Settings(policies=["act"], probe_lrs=[1e-4], probe_steps=200, batch_size=16)
+    probe_mod.Prober(settings, layout, ledger, said.append).run_all()
+    path = layout.root / "probe" / "act" / "lr1e-4" / "result.json"
+    older = json.loads(path.read_text())
+    del older["replay"]
+    path.write_text(json.dumps(older))
+    out = probe_mod.Prober(settings, layout, ledger, said.append).run_all()
+    assert out["best"] == {"act": "1e-4"}
+    assert "[probe] act lr 1e-4: scored before runs were replayed (no replay); judged on its score alone" in said

@@ -159,7 +159,13 @@ def test_the_probe_trains_real_short_runs_resumes_a_killed_one_and_the_report_sh
     assert all(r["logged"] == 4 and r["steps"] == 40 and r["loss_last_quarter"] > 0 for r in runs.values())
     assert runs["1e-5"]["segments"] == 2 and runs["1e-3"]["segments"] == 1
     assert any(r.get("interrupted") for r in ledger(wd) if r["run"] == "probe/act/lr1e-5")
-    assert probe["best"]["act"] in runs and "--policy-flag act=--policy.optimizer_lr=" in probed.stdout
+    assert all(r["replay"]["frames"] > 0 and r["replay"]["zero_motion_err"] > 0 for r in runs.values())  # replayed
+    beat = [lr for lr, r in runs.items() if r["replay"]["beats_zero_motion"]]
+    if beat:  # 40 steps may or may not get a model past zero motion; the choice must follow the rule either way
+        assert probe["best"]["act"] == min(beat, key=lambda lr: runs[lr]["loss_last_quarter"])
+        assert "--policy-flag act=--policy.optimizer_lr=" in probed.stdout
+    else:
+        assert "act" not in probe["best"] and "beat zero motion in the replay at 40 steps" in probed.stdout
     assert not (first / "train").exists()  # no checkpoint or output dir left behind
     again = study(wd, results, *probe_args)
     assert again.returncode == 0 and again.stdout.count("done earlier, skipped") == 2

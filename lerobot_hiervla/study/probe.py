@@ -8,6 +8,12 @@ frames were trained on, so the score measures the fit to the training episodes, 
 The evaluation init states play no part. Each policy's default learning rate is always among the candidates, so the probe can only keep or beat
 the default. Scores compare the learning rates of one policy, never two policies (their losses differ).
 
+A low loss does not show that a model uses its inputs: at a high rate ACT's loss fell fast to a plateau while its
+output collapsed to one action whatever the observation. So each finished run's last checkpoint also replays
+recorded episodes (`replay.replay_actions`: the validation episodes when `--val-episodes` holds some out,
+else training episodes), and the choice is the lowest score among the runs whose replayed arm actions are
+closer to the recorded ones than always-zero motion is. A rate that fails this is reported, never chosen.
+
 A probe run saves a checkpoint every quarter of its steps (only the newest is kept). A cut run resumes from
 it with `lerobot-train --resume=true`, whose data order continues sample-exactly, and its score joins the
 losses each segment logged up to where the next one resumed (`segments` in `plan.json`), so a cut run
@@ -28,7 +34,9 @@ from pathlib import Path
 from lerobot_hiervla.atomic_io import atomic_write_text
 from lerobot_hiervla.study.divergence import NonFiniteWatch, first_non_finite_index, loss_values
 from lerobot_hiervla.study.ledger import Ledger, log_segments, run_logged, tail
-from lerobot_hiervla.study.protocol import Layout, Settings, base_policy, bin_path, subprocess_env, train_flags
+from lerobot_hiervla.study.protocol import (REPO_ID, Layout, Settings, base_policy, bin_path, subprocess_env,
+                                            train_flags, training_episodes)
+from lerobot_hiervla.study.replay import replay_actions
 from lerobot_hiervla.study.train import checkpoints, last_checkpoint, lerobot_train_command
 
 # The config fields that set a policy's learning rate (ACT's backbone has its own, set to the same value).
@@ -37,6 +45,8 @@ LR_FIELDS = {"smolvla": ("optimizer_lr",), "act": ("optimizer_lr", "optimizer_lr
 LOG_FREQ = 10
 PROBE_FILE = "probe.json"
 PROBE_CHECKPOINTS = 4  # checkpoints per probe run: a cut run loses at most a quarter of its steps
+REPLAY_EPISODES_PER_TASK = 2
+REPLAY_FRAMES = 100  # per episode: the approach and grasp, where a collapsed model already fails
 
 
 def default_lr(policy: str) -> float:
@@ -86,6 +96,21 @@ def score(losses: list[float]) -> dict:
     if first_bad is not None:
         out["non_finite_at_step"] = (first_bad + 1) * LOG_FREQ
     return out
+
+
+def choose(runs: dict, steps: int) -> str | None:
+    """The learning rate (label) with the lowest score among the finite runs at `steps` whose replay beats
+    zero motion (a run scored before runs were replayed has no replay and is judged on its score); None if
+    there is none."""
+    usable = {lr: r["loss_last_quarter"] for lr, r in runs.items()
+              if r["steps"] == steps and r["loss_last_quarter"] is not None
+              and (r.get("replay") is None or r["replay"]["beats_zero_motion"])}
+    return min(usable, key=usable.get) if usable else None
+
+
+def all_episodes(layout: Layout) -> list[int]:
+    meta = json.loads((layout.data / "meta" / "hiervla_demos.json").read_text())["episodes"]
+    return [e["episode_index"] for e in meta]
 
 
 def probe_save_freq(steps: int) -> int:
@@ -139,18 +164,19 @@ class Prober:
         out = per_policy(json.loads(path.read_text())) if path.is_file() else per_policy({})
         runs = out["runs"]
         out.update(batch_size=self.s.batch_size, train_frames=frames,
-                   score="mean logged training loss over the last quarter of the steps")
+                   score="mean logged training loss over the last quarter of the steps",
+                   choice="the lowest score among the runs whose replay beats zero motion")
         out.setdefault("best", {})
         for policy in self.s.policies:
             out["steps"][policy], out["frames_unseen"][policy] = self.s.probe_steps, samples < frames
             for lr in candidates(policy, self.s.probe_lrs):
                 runs.setdefault(policy, {})[lr_label(lr)] = self.run_one(policy, lr)
                 atomic_write_text(path, json.dumps(out, indent=1))
-            scored = {k: r["loss_last_quarter"] for k, r in runs[policy].items()
-                      if r["steps"] == self.s.probe_steps and r["loss_last_quarter"] is not None}
             out["best"].pop(policy, None)
-            if scored:
-                out["best"][policy] = min(scored, key=scored.get)
+            choice = choose(runs[policy], self.s.probe_steps)
+            if choice:
+                out["best"][policy] = choice
+            self.report_rejected(policy, runs[policy])
         out["suggested_flags"] = [f"{p}={f}" for p, lr in out["best"].items() for f in lr_flags(p, float(lr))]
         atomic_write_text(path, json.dumps(out, indent=1))
         if samples >= frames:
@@ -159,11 +185,34 @@ class Prober:
         for p in self.s.policies:
             if p in out["best"]:
                 lr = out["best"][p]
-                self.say(f"[probe] {p}: lowest loss at lr {lr}; train with "
+                self.say(f"[probe] {p}: lowest loss (of the rates that beat zero motion) at lr {lr}; train with "
                          + " ".join(f"--policy-flag {p}={f}" for f in lr_flags(p, float(lr))))
+            elif any(not r["diverged"] for r in runs[p].values() if r["steps"] == self.s.probe_steps):
+                self.say(f"[probe] {p}: no learning rate's model beat zero motion in the replay at "
+                         f"{self.s.probe_steps} steps; probe longer (--probe-steps) or at other rates")
             else:
                 self.say(f"[probe] {p}: every learning rate diverged at {self.s.probe_steps} steps; try lower ones")
         return out
+
+    def report_rejected(self, policy: str, runs: dict) -> None:
+        for lr, r in sorted(runs.items(), key=lambda kv: float(kv[0])):
+            rp = r.get("replay")
+            if r["steps"] == self.s.probe_steps and rp and not rp["beats_zero_motion"]:
+                self.say(f"[probe] {policy} lr {lr}: score {r['loss_last_quarter']}, but its replayed arm error "
+                         f"{rp['arm_err']} is not below zero motion's {rp['zero_motion_err']}: not chosen")
+            elif r["steps"] == self.s.probe_steps and r["loss_last_quarter"] is not None and rp is None:
+                self.say(f"[probe] {policy} lr {lr}: scored before runs were replayed (no replay); judged on its "
+                         "score alone")
+
+    def replay(self, checkpoint: Path) -> dict:
+        """The replay of a probe run's last checkpoint, on held-out episodes when there is a validation split."""
+        train = training_episodes(self.L, self.s)
+        if train is None:
+            allowed, on = None, "training episodes (no validation split)"
+        else:
+            allowed, on = set(all_episodes(self.L)) - set(train), "validation episodes (held out of training)"
+        return {"on": on, **replay_actions(checkpoint, REPO_ID, self.L.data, episodes_per_task=REPLAY_EPISODES_PER_TASK,
+                                           frames=REPLAY_FRAMES, allowed_episodes=allowed)}
 
     def run_one(self, policy: str, lr: float) -> dict:
         name = f"probe/{policy}/lr{lr_label(lr)}"
@@ -179,6 +228,11 @@ class Prober:
                 self.say(f"[probe] {policy} lr {lr_label(lr)}: done earlier, skipped")
                 return done
         out_dir, log = run_dir / "train", run_dir / "train.log"
+        scored_path = run_dir / "scored.json"  # trained and scored, its replay still to run (a cut came between)
+        if scored_path.is_file() and last_checkpoint(out_dir) is not None:
+            scored = json.loads(scored_path.read_text())
+            if scored["steps"] == self.s.probe_steps:
+                return self.finish(policy, lr, scored, out_dir, result_path)
         steps, save_freq = self.s.probe_steps, probe_save_freq(self.s.probe_steps)
         last = last_checkpoint(out_dir)
         segment = {"log_index": len(log_segments(log)), "start_step": 0}  # the index run_logged's next one gets
@@ -213,6 +267,22 @@ class Prober:
         elif result["logged"] != steps // LOG_FREQ:
             raise RuntimeError(f"{name}: {result['logged']} losses logged, expected {steps // LOG_FREQ} "
                                f"(one per {LOG_FREQ} steps); log {log}")
+        else:
+            atomic_write_text(scored_path, json.dumps(result, indent=1))
+            return self.finish(policy, lr, result, out_dir, result_path)
         atomic_write_text(result_path, json.dumps(result, indent=1))
+        shutil.rmtree(out_dir, ignore_errors=True)  # nothing in it is used again (non-finite weights)
+        return result
+
+    def finish(self, policy: str, lr: float, result: dict, out_dir: Path, result_path: Path) -> dict:
+        """Replay the finished run's last checkpoint, write its result, and delete its weights."""
+        model = checkpoints(out_dir).get(self.s.probe_steps)
+        if model is None:
+            raise RuntimeError(f"probe {policy} lr {lr_label(lr)}: no checkpoint at its last step "
+                               f"{self.s.probe_steps} in {out_dir} to replay")
+        self.say(f"[probe] {policy} lr {lr_label(lr)}: replaying recorded episodes through its last checkpoint")
+        result = {**result, "replay": self.replay(model)}
+        atomic_write_text(result_path, json.dumps(result, indent=1))
+        (result_path.parent / "scored.json").unlink(missing_ok=True)
         shutil.rmtree(out_dir, ignore_errors=True)  # nothing in it is used again
         return result

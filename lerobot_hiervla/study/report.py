@@ -182,13 +182,19 @@ def probe_table(probe: dict) -> list[str]:
              f"Batch {probe['batch_size']}, on the {probe['train_frames']} training frames; score: {probe['score']} "
              "(lower is better, comparable within a policy only). While steps x batch stays below the training "
              "frames, it is a loss on frames new to the run, from its training episodes.", "",
-             "| policy | steps | lr | score | final loss | wall s |", "|---|---:|---:|---:|---:|---:|"]
+             "Replay: each finished run's last checkpoint on recorded episodes, its mean arm-action error against "
+             "always-zero motion's; a run that is no better than zero motion is not chosen, whatever its score.", "",
+             "| policy | steps | lr | score | final loss | replay arm / zero error | wall s |",
+             "|---|---:|---:|---:|---:|---:|---:|"]
     for policy, runs in probe["runs"].items():
         for lr, r in sorted(runs.items(), key=lambda kv: (kv[1]["steps"], float(kv[0]))):
             sc = "diverged" if r["diverged"] else r["loss_last_quarter"]
-            best = " (lowest)" if probe.get("best", {}).get(policy) == lr else ""
+            best = " (chosen)" if probe.get("best", {}).get(policy) == lr else ""
             final = "–" if r["final_loss"] is None else r["final_loss"]
-            lines.append(f"| {policy} | {r['steps']} | {lr}{best} | {sc} | {final} | {r['wall_s']:.0f} |")
+            rp = r.get("replay")
+            replay = "–" if rp is None else (f"{rp['arm_err']} / {rp['zero_motion_err']}"
+                                            + ("" if rp["beats_zero_motion"] else " (no better than zero motion)"))
+            lines.append(f"| {policy} | {r['steps']} | {lr}{best} | {sc} | {final} | {replay} | {r['wall_s']:.0f} |")
     seen = [p for p, unseen in probe.get("frames_unseen", {}).items() if not unseen]
     if seen:
         lines += ["", f"{', '.join(seen)}: more samples than training frames, so the later losses are partly on "
