@@ -8,6 +8,8 @@ The first `--steps` frames of the first `--episodes-per-task` episodes of each t
 task and pooled: the arm error against the recorded actions, the same for always-zero motion (the floor a
 policy must beat), and the share of frames with the recorded gripper sign
 (`lerobot_hiervla.study.replay`). Works for any LeRobot policy type (HierVLA, SmolVLA, ACT, Diffusion Policy).
+The policy runs as the study evaluates it (Diffusion Policy with DDIM, 10 denoising steps) unless
+`--no-eval-overrides` is given.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ import argparse
 import json
 from pathlib import Path
 
+from lerobot_hiervla.study.protocol import EVAL_OVERRIDES
 from lerobot_hiervla.study.replay import replay_actions
 
 
@@ -27,9 +30,12 @@ def main() -> None:
     p.add_argument("--episodes-per-task", type=int, default=2)
     p.add_argument("--steps", type=int, default=100)
     p.add_argument("--json", default=None)
+    p.add_argument("--no-eval-overrides", action="store_true", help="replay the saved config unchanged")
     a = p.parse_args()
+    policy_type = json.loads((Path(a.policy_path) / "config.json").read_text())["type"]
+    overrides = [] if a.no_eval_overrides else EVAL_OVERRIDES.get(policy_type, [])
     out = replay_actions(a.policy_path, a.repo_id, a.root, episodes_per_task=a.episodes_per_task, frames=a.steps,
-                         say=lambda m: print(m, flush=True))
+                         overrides=overrides, say=lambda m: print(m, flush=True))
     print({k: v for k, v in out.items() if k != "per_task"})
     if a.json:
         Path(a.json).write_text(json.dumps(out, indent=1))

@@ -96,9 +96,11 @@ class FakeReplay:
     def __init__(self):
         self.collapsed, self.calls = set(), []
 
-    def __call__(self, model, repo_id, root, *, episodes_per_task, frames, allowed_episodes=None, say=None):
+    def __call__(self, model, repo_id, root, *, episodes_per_task, frames, allowed_episodes=None, overrides=(),
+                 say=None):
         lr = json.loads((Path(model) / "train_config.json").read_text())["lr"]
         self.calls.append((lr, int(Path(model).parent.name), allowed_episodes))
+        self.overrides = list(overrides)
         arm = 0.2 if lr in self.collapsed else 0.05
         return {"frames": frames, "episodes_per_task": episodes_per_task, "arm_err": arm, "zero_motion_err": 0.1,
                 "gripper_sign_agree": 0.5, "beats_zero_motion": arm < 0.1, "per_task": {}}
@@ -207,7 +209,7 @@ def test_a_cut_probe_run_resumes_from_its_newest_checkpoint_and_scores_as_if_unc
     assert [flag(c, "resume") for c in fake.calls] == [None]  # 1e-5 at 400 steps was done; 1e-4 from zero
 
 
-def test_each_policy_keeps_its_own_probe_step_count_and_choice(tmp_path, monkeypatch):
+def test_each_policy_keeps_its_own_probe_step_count_and_choice(tmp_path, monkeypatch, fake_replay):
     """A slow policy probed in its own invocation at fewer steps leaves the other policy's runs, step count
     and chosen learning rate as they were; a probe.json from before steps were per policy is converted."""
     fake = FakeTrain(lambda lr, step: abs(math.log10(lr) + 3.5) + 10.0 / step)
@@ -220,6 +222,7 @@ def test_each_policy_keeps_its_own_probe_step_count_and_choice(tmp_path, monkeyp
     path.write_text(json.dumps(old_style))
     out = probe_mod.Prober(Settings(policies=["diffusion"], probe_lrs=[3e-4], probe_steps=200), layout, ledger,
                            print).run_all()
+    assert fake_replay.overrides == ["--policy.noise_scheduler_type=DDIM", "--policy.num_inference_steps=10"]
     assert out["steps"] == {"act": 400, "diffusion": 200}
     assert out["best"] == {"act": "3e-4", "diffusion": "3e-4"}  # ACT's choice survives diffusion's probe
     assert set(out["runs"]["diffusion"]) == {"1e-4", "3e-4"}  # Diffusion Policy's default is 1e-4

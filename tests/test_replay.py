@@ -8,7 +8,7 @@ from collections import defaultdict
 import numpy as np
 import pytest
 
-from lerobot_hiervla.study.replay import replay_actions
+from lerobot_hiervla.study.replay import apply_overrides, replay_actions
 
 
 @pytest.fixture(scope="module")
@@ -62,3 +62,24 @@ def test_the_replay_compares_the_policy_with_the_recorded_actions_and_with_zero_
         replay_actions(tiny_act, tiny_dataset.repo_id, tiny_dataset.root, allowed_episodes={99})
     with pytest.raises(ValueError, match="frames=0 must be >= 1"):
         replay_actions(tiny_act, tiny_dataset.repo_id, tiny_dataset.root, frames=0)
+
+
+def test_overrides_change_the_policy_as_it_is_replayed_and_bad_ones_are_named(tiny_act, tiny_dataset):
+    args = (tiny_act, tiny_dataset.repo_id, tiny_dataset.root)
+    chunked = replay_actions(*args, episodes_per_task=1, frames=8)
+    every_frame = replay_actions(*args, episodes_per_task=1, frames=8, overrides=["--policy.n_action_steps=1"])
+    assert chunked["overrides"] == {} and every_frame["overrides"] == {"n_action_steps": 1}
+    assert every_frame["arm_err"] != pytest.approx(chunked["arm_err"], abs=1e-7)  # a new chunk at every frame
+    assert every_frame["zero_motion_err"] == chunked["zero_motion_err"]
+
+    from lerobot.policies.act.configuration_act import ACTConfig
+
+    cfg = ACTConfig()
+    assert apply_overrides(cfg, ["--policy.temporal_ensemble_coeff=0.01", "--policy.use_vae=false"]) == \
+        {"temporal_ensemble_coeff": 0.01, "use_vae": False}  # a field that defaults to None: read as JSON
+    with pytest.raises(ValueError, match="ACTConfig has no field 'no_such_field'"):
+        apply_overrides(cfg, ["--policy.no_such_field=1"])
+    with pytest.raises(ValueError, match="expected --policy.KEY=VALUE"):
+        apply_overrides(cfg, ["n_action_steps=1"])
+    with pytest.raises(ValueError, match="use_vae is a bool"):
+        apply_overrides(cfg, ["--policy.use_vae=maybe"])

@@ -34,8 +34,8 @@ from pathlib import Path
 from lerobot_hiervla.atomic_io import atomic_write_text
 from lerobot_hiervla.study.divergence import NonFiniteWatch, first_non_finite_index, loss_values
 from lerobot_hiervla.study.ledger import Ledger, log_segments, run_logged, tail
-from lerobot_hiervla.study.protocol import (REPO_ID, Layout, Settings, base_policy, bin_path, subprocess_env,
-                                            train_flags, training_episodes)
+from lerobot_hiervla.study.protocol import (EVAL_OVERRIDES, REPO_ID, Layout, Settings, base_policy, bin_path,
+                                            subprocess_env, train_flags, training_episodes)
 from lerobot_hiervla.study.replay import replay_actions
 from lerobot_hiervla.study.train import checkpoints, last_checkpoint, lerobot_train_command
 
@@ -204,15 +204,17 @@ class Prober:
                 self.say(f"[probe] {policy} lr {lr}: scored before runs were replayed (no replay); judged on its "
                          "score alone")
 
-    def replay(self, checkpoint: Path) -> dict:
-        """The replay of a probe run's last checkpoint, on held-out episodes when there is a validation split."""
+    def replay(self, policy: str, checkpoint: Path) -> dict:
+        """The replay of a probe run's last checkpoint, on held-out episodes when there is a validation split,
+        with the policy's evaluation overrides (it is judged as it would be evaluated)."""
         train = training_episodes(self.L, self.s)
         if train is None:
             allowed, on = None, "training episodes (no validation split)"
         else:
             allowed, on = set(all_episodes(self.L)) - set(train), "validation episodes (held out of training)"
         return {"on": on, **replay_actions(checkpoint, REPO_ID, self.L.data, episodes_per_task=REPLAY_EPISODES_PER_TASK,
-                                           frames=REPLAY_FRAMES, allowed_episodes=allowed)}
+                                           frames=REPLAY_FRAMES, allowed_episodes=allowed,
+                                           overrides=EVAL_OVERRIDES.get(base_policy(policy), []))}
 
     def run_one(self, policy: str, lr: float) -> dict:
         name = f"probe/{policy}/lr{lr_label(lr)}"
@@ -281,7 +283,7 @@ class Prober:
             raise RuntimeError(f"probe {policy} lr {lr_label(lr)}: no checkpoint at its last step "
                                f"{self.s.probe_steps} in {out_dir} to replay")
         self.say(f"[probe] {policy} lr {lr_label(lr)}: replaying recorded episodes through its last checkpoint")
-        result = {**result, "replay": self.replay(model)}
+        result = {**result, "replay": self.replay(policy, model)}
         atomic_write_text(result_path, json.dumps(result, indent=1))
         (result_path.parent / "scored.json").unlink(missing_ok=True)
         shutil.rmtree(out_dir, ignore_errors=True)  # nothing in it is used again

@@ -9,10 +9,14 @@ loop as they would in the simulator). The actions are compared with the recorded
 - `gripper_sign_agree`: the share of frames where the gripper command has the recorded sign.
 A model whose output ignores its inputs (collapsed to one action) does not beat zero motion, however low its
 training loss; the learning-rate probe uses this to reject such rates. Works for any LeRobot policy type.
+`overrides` (`--policy.KEY=VALUE`) change the saved config before the policy is built, so the replay runs the
+policy as the study evaluates it (Diffusion Policy with DDIM and 10 denoising steps: DDPM's 100 cost ~29 s per
+chunk on a 2-core CPU).
 """
 
 from __future__ import annotations
 
+import json
 from collections import defaultdict
 from pathlib import Path
 
@@ -20,8 +24,40 @@ ARM_DIMS = 6
 GRIPPER_DIM = 6
 
 
+def _literal(value: str):
+    """A number, bool or null written as JSON, else the text itself (for a field whose current value is None)."""
+    try:
+        return json.loads(value)
+    except json.JSONDecodeError:
+        return value
+
+
+def apply_overrides(cfg, overrides: list[str]) -> dict:
+    """Set `--policy.KEY=VALUE` flags on a policy config, each VALUE cast to the type of the field's current
+    value (read as JSON when that is None); returns {KEY: new value}. An unknown KEY or a flag of another form
+    is an error naming it."""
+    applied = {}
+    for flag in overrides:
+        key, sep, value = flag.removeprefix("--policy.").partition("=")
+        if not flag.startswith("--policy.") or not sep:
+            raise ValueError(f"replay override {flag!r}: expected --policy.KEY=VALUE")
+        if not hasattr(cfg, key):
+            raise ValueError(f"replay override {flag!r}: {type(cfg).__name__} has no field {key!r}")
+        old = getattr(cfg, key)
+        if isinstance(old, bool):
+            if value.lower() not in ("true", "false"):
+                raise ValueError(f"replay override {flag!r}: {key} is a bool (true or false)")
+            new = value.lower() == "true"
+        else:
+            new = _literal(value) if old is None else type(old)(value)
+        setattr(cfg, key, new)
+        applied[key] = new
+    return applied
+
+
 def replay_actions(policy_path: str | Path, repo_id: str, root: str | Path | None, *, episodes_per_task: int = 2,
-                   frames: int = 100, allowed_episodes: set[int] | None = None, say=None) -> dict:
+                   frames: int = 100, allowed_episodes: set[int] | None = None, overrides: list[str] = (),
+                   say=None) -> dict:
     """Replay `episodes_per_task` episodes of each task (the first ones, among `allowed_episodes` when given)
     through the policy at `policy_path`; returns per-task and pooled errors (see the module docstring)."""
     import numpy as np
@@ -36,6 +72,7 @@ def replay_actions(policy_path: str | Path, repo_id: str, root: str | Path | Non
         raise ValueError(f"replay: episodes_per_task={episodes_per_task} and frames={frames} must be >= 1")
     cfg = PreTrainedConfig.from_pretrained(policy_path)
     cfg.device = "cpu"
+    applied = apply_overrides(cfg, list(overrides))
     policy = get_policy_class(cfg.type).from_pretrained(policy_path, config=cfg).eval()
     pre, post = make_pre_post_processors(cfg, pretrained_path=str(policy_path))
     ds = LeRobotDataset(repo_id, root=root)
@@ -72,4 +109,4 @@ def replay_actions(policy_path: str | Path, repo_id: str, root: str | Path | Non
     arm_err, zero_err = float(np.mean(all_arm)), float(np.mean(all_zero))
     return {"frames": len(all_arm), "episodes_per_task": episodes_per_task, "arm_err": round(arm_err, 5),
             "zero_motion_err": round(zero_err, 5), "gripper_sign_agree": round(float(np.mean(all_agree)), 4),
-            "beats_zero_motion": arm_err < zero_err, "per_task": per_task}
+            "beats_zero_motion": arm_err < zero_err, "overrides": applied, "per_task": per_task}
