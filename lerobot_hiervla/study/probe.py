@@ -108,11 +108,6 @@ def choose(runs: dict, steps: int) -> str | None:
     return min(usable, key=usable.get) if usable else None
 
 
-def all_episodes(layout: Layout) -> list[int]:
-    meta = json.loads((layout.data / "meta" / "hiervla_demos.json").read_text())["episodes"]
-    return [e["episode_index"] for e in meta]
-
-
 def probe_save_freq(steps: int) -> int:
     """A multiple of LOG_FREQ near steps / PROBE_CHECKPOINTS: a resumed segment then logs at the same steps
     as an uncut run, so the joined losses line up."""
@@ -211,7 +206,10 @@ class Prober:
         if train is None:
             allowed, on = None, "training episodes (no validation split)"
         else:
-            allowed, on = set(all_episodes(self.L)) - set(train), "validation episodes (held out of training)"
+            from lerobot_hiervla.study.data import recorded_episodes
+
+            allowed = {e["episode_index"] for e in recorded_episodes(self.L)} - set(train)
+            on = "validation episodes (held out of training)"
         return {"on": on, **replay_actions(checkpoint, REPO_ID, self.L.data, episodes_per_task=REPLAY_EPISODES_PER_TASK,
                                            frames=REPLAY_FRAMES, allowed_episodes=allowed,
                                            overrides=EVAL_OVERRIDES.get(base_policy(policy), []))}
