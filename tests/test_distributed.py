@@ -2,9 +2,11 @@
 the skill cache built once by the two processes together, and the same objective as one process with the
 same global batch."""
 
+import contextlib
 import json
 import os
 import re
+import signal
 import socket
 import subprocess
 import sys
@@ -18,19 +20,31 @@ from test_cli import TINY_FLAGS  # noqa: E402
 
 
 def _run_group(cmd, env, timeout: int) -> subprocess.CompletedProcess:
-    """Run a launcher in its own process group; on a timeout kill the whole group, so a hung worker rank
-    (torchrun's children) never outlives the test."""
-    import signal
+    """Run a launcher; on a timeout kill it and every process below it, then fail. torchrun starts each
+    worker in a session of its own, so killing the launcher's process group alone would leave hung workers
+    holding our pipes, and reading the output would then block forever instead of failing the test."""
+    import psutil
 
     proc = subprocess.Popen([str(c) for c in cmd], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             stdin=subprocess.DEVNULL, env=env, start_new_session=True)
     try:
         out, err = proc.communicate(timeout=timeout)
     except subprocess.TimeoutExpired:
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.communicate()
-        raise
+        tree = [proc.pid, *(c.pid for c in psutil.Process(proc.pid).children(recursive=True))]
+        for pid in tree:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+        out, err = proc.communicate(timeout=60)
+        pytest.fail(f"{cmd[0]} ran past {timeout} s and was killed with its {len(tree) - 1} child process(es); "
+                    f"its output:\n{(out + err)[-4000:]}")
     return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
+
+
+def _launch_env(**extra: str) -> dict[str, str]:
+    """The environment of a launched run: offline, one thread per process, and the processes' gloo group
+    on the loopback device, so the test never depends on how the machine's host name resolves."""
+    return {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1", "MASTER_ADDR": "127.0.0.1",
+            "GLOO_SOCKET_IFNAME": "lo", **extra}
 
 
 def _free_port() -> int:
@@ -40,13 +54,14 @@ def _free_port() -> int:
 
 
 def _train(stage, nproc, batch, tiny_vlm, tiny_dataset, out, extra=()):
-    launcher = [BIN / "torchrun", f"--nproc_per_node={nproc}", f"--master_port={_free_port()}",
+    launcher = [BIN / "torchrun", f"--nproc_per_node={nproc}", "--master_addr=127.0.0.1",
+                f"--master_port={_free_port()}",
                 BIN / "lerobot-train"] if nproc > 1 else [BIN / "lerobot-train"]
     cmd = [*launcher, "--policy.type=hiervla", f"--policy.stage={stage}", f"--policy.vlm_model_name={tiny_vlm}",
            *TINY_FLAGS, *extra, f"--dataset.repo_id={tiny_dataset.repo_id}", f"--dataset.root={tiny_dataset.root}",
            "--steps=12", f"--batch_size={batch}", "--log_freq=1", "--save_freq=12", "--num_workers=0",
            "--wandb.enable=false", f"--output_dir={out}", "--seed=3"]
-    env = {**os.environ, "ACCELERATE_USE_CPU": "1", "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1"}
+    env = _launch_env(ACCELERATE_USE_CPU="1")
     res = _run_group(cmd, env, timeout=600)
     log = res.stdout + res.stderr
     assert res.returncode == 0, log[-4000:]
@@ -94,10 +109,11 @@ def test_skill_cache_command_builds_in_two_processes_and_training_reuses_it(tiny
     from lerobot_hiervla.skill_cache import build_record_path
 
     cache = tmp_path / "cache"
-    cmd = [BIN / "torchrun", "--nproc_per_node=2", f"--master_port={_free_port()}", BIN / "hiervla-skill-cache",
+    cmd = [BIN / "torchrun", "--nproc_per_node=2", "--master_addr=127.0.0.1", f"--master_port={_free_port()}",
+           BIN / "hiervla-skill-cache",
            f"--policy.skill_checkpoint={stage1_checkpoint}", f"--dataset.repo_id={tiny_dataset.repo_id}",
            f"--dataset.root={tiny_dataset.root}", f"--policy.skill_cache_dir={cache}", "--num_workers=0"]
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1"}
+    env = _launch_env()
     res = _run_group(cmd, env, timeout=600)
     assert res.returncode == 0, (res.stdout + res.stderr)[-4000:]
     info = json.loads(res.stdout.strip().splitlines()[-1])

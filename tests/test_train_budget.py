@@ -193,6 +193,33 @@ def test_no_correction_from_a_short_stretch_or_worth_less_than_a_restart(tmp_pat
     assert check() is False and state["target_steps"] == 1000 and state["measured_step_s"] == pytest.approx(0.5)
 
 
+def test_a_plan_that_overruns_by_less_than_the_tolerance_is_still_shortened(tmp_path, monkeypatch):
+    from lerobot_hiervla.study import train as train_mod
+    from lerobot_hiervla.study.ledger import Ledger
+    from lerobot_hiervla.study.protocol import Layout, Settings
+    from lerobot_hiervla.study.train import REPLAN_TOLERANCE, Trainer
+
+    clock = [10_000.0]
+    monkeypatch.setattr(train_mod.time, "time", lambda: clock[0])
+    ledger = Ledger(tmp_path / "ledger.jsonl")
+    ledger.add(run="r", kind="calibrate", wall_s=60.0)
+    trainer = Trainer(Settings(), Layout(tmp_path / "wd"), ledger, say=lambda msg: None)
+    for pace, overruns in ((0.98, True), (0.94, False)):
+        out, state = tmp_path / f"p{pace}", {"target_steps": 1000, "save_freq": 200, "startup_s": 20.0}
+        _checkpoint(out, 40)
+        check = trainer._replan_check("r", out, state, lambda: None, 1000.0, 40, clock[0])
+        clock[0] += 20.0 + 200 * pace
+        _checkpoint(out, 240)
+        left = 1000.0 - 60.0 - (20.0 + 200 * pace)  # what this segment has left if it runs on
+        fit = 240 + int((left - 20.0) / pace * 0.95)
+        assert abs(fit - 1000) < REPLAN_TOLERANCE * 1000  # a small misjudgement either way
+        assert ((1000 - 240) * pace > left) is overruns
+        # 0.98 s/step: 760 steps need 745 s of the 724 s left; the deadline would cut them and lose every step
+        # since the last checkpoint, so the plan is shortened at once. 0.94 s/step: they fit, no restart.
+        assert check() is overruns
+        assert state["target_steps"] == (fit if overruns else 1000), (pace, state)
+
+
 def test_training_a_cut_lost_after_its_last_checkpoint_is_given_back(tmp_path):
     from lerobot_hiervla.study.ledger import Ledger
     from lerobot_hiervla.study.protocol import Layout, Settings

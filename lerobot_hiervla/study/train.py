@@ -5,8 +5,8 @@ every step, one checkpoint). Its per-step time and start-up cost give the step c
 the budget; training then resumes from that checkpoint with `--steps=<target>` (LR schedules are built for
 the target; only the calibration steps ran under a schedule scaled to themselves) and `--save_freq` giving
 `n_checkpoints` checkpoints. At each checkpoint the pace since the previous one is measured; a plan that
-would end more than 10 % away from the budget is corrected there (up to `MAX_REPLANS` restarts); a short
-segment whose next regular checkpoint is beyond its first half saves every quarter to half of itself, so it
+would overrun the budget, or end more than 10 % short of it, is corrected there (up to `MAX_REPLANS`
+restarts); a short segment whose next regular checkpoint is beyond its first half saves every quarter to half of itself, so it
 too is measured and corrected (those extra checkpoints are deleted once a newer one exists). A deadline
 stops the trainer when the budget is spent, keeping the last checkpoint; the training it cut after that
 checkpoint is in no model, so that time is given back once (`refund_s` in the state) and the run resumes
@@ -46,8 +46,10 @@ CALIB_WARMUP = 15  # calibration steps left out of the step time (first batches,
 SAFETY = 0.95  # fraction of the remaining budget the step count is planned for
 LOG_FREQ = 25
 MAX_REPLANS = 3  # restarts a run may spend correcting its plan (each pays the start-up again)
-# A plan is corrected only when it is off by more than this: this machine's pace varies by 10-20 % between
-# stretches of one run, and a correction inside that noise only pays a restart.
+# A plan that would end short of the budget is lengthened only when it is off by more than this: this machine's
+# pace varies by 10-20 % between stretches of one run, and a correction inside that noise only pays a restart.
+# A plan that would overrun is always shortened: left alone, the deadline cuts it and every step since its last
+# checkpoint is lost, which costs more than a restart's start-up.
 REPLAN_TOLERANCE = 0.10
 # ... and only from a stretch of at least this share of the segment's planned steps (a checkpoint a few steps
 # after a restart measures the start-up's slow first steps, not the pace).
@@ -369,12 +371,13 @@ class Trainer:
 
     def _replan_check(self, name, out, state, save_state, budget_s, first_step, seg_start):
         """A `stop_when` for a resumed segment: at each of its checkpoints the pace since the previous one
-        (the first: since the segment started, less its start-up) gives the steps that fit the budget. If the
-        plan is more than `REPLAN_TOLERANCE` off, by more steps than a restart's start-up would cost, measured
-        over at least `MIN_PACE_STRETCH` of the segment, the segment stops at that checkpoint and resumes with
-        the steps that fit (at most `MAX_REPLANS` times per run): the calibration's short sample misjudges some
-        runs by 10-40 %, and a run cut by its deadline loses the steps after its last checkpoint and never finishes its LR
-        schedule."""
+        (the first: since the segment started, less its start-up) gives the steps that fit the budget. Measured
+        over at least `MIN_PACE_STRETCH` of the segment, a plan that would not finish within the budget at that
+        pace, or one that would end more than `REPLAN_TOLERANCE` short of it by more steps than a restart's
+        start-up would cost, stops the segment at that checkpoint; it resumes with the steps that fit (at most
+        `MAX_REPLANS` times per run). The calibration's short sample misjudges some runs by 10-40 %, and a run
+        cut by its deadline loses the steps after its last checkpoint and never finishes its LR schedule: any
+        overrun costs more than a restart, while a short plan only wastes what the correction would gain."""
         startup = state.get("startup_s", 0.0)
         seen = {first_step: seg_start + startup}  # step -> when it was reached
         min_stretch = MIN_PACE_STRETCH * (state["target_steps"] - first_step)
@@ -389,12 +392,14 @@ class Trainer:
                 return False
             pace = max(1e-6, (now - seen[prev]) / (ckpt - prev))
             seen[ckpt] = now
-            left = budget_s - self.ledger.wall_s(name) - (now - seg_start) - startup
-            target = fitted_target(ckpt, left, pace)
+            left_here = budget_s - self.ledger.wall_s(name) - (now - seg_start)  # if this segment runs on
+            target = fitted_target(ckpt, left_here - startup, pace)  # after a restart, which pays the start-up
             planned = state["target_steps"]
             state["measured_step_s"] = round(pace, 4)
-            # A restart pays the start-up again: a correction worth less training than that is not made.
-            stop = abs(target - planned) > REPLAN_TOLERANCE * planned and abs(target - planned) * pace > startup
+            overruns = (planned - ckpt) * pace > left_here
+            # Lengthening pays the start-up again: a correction worth less training than that is not made.
+            gain = target - planned
+            stop = overruns or (gain > REPLAN_TOLERANCE * planned and gain * pace > startup)
             if stop:
                 state.update(target_steps=target, planned_steps=planned, replans=replans(state) + 1,
                              save_freq=max(1, math.ceil(target / self.s.n_checkpoints)))
