@@ -286,3 +286,52 @@ def test_diffusion_policy_warms_its_learning_rate_up_within_a_budget_sized_run(t
     assert lrs[-1] < 0.01 * study.optimizer_lr  # decayed by the end
     default = lr_per_step(DiffusionConfig())
     assert max(default) < study.optimizer_lr and default[-1] == max(default)  # still warming up at the end
+
+
+def test_the_contact_sheet_takes_its_failure_from_the_sweep_when_the_plain_evaluation_has_none(tmp_path, monkeypatch):
+    import av
+    import numpy as np
+
+    from lerobot_hiervla.study.figures import contact_sheet
+    from lerobot_hiervla.study.protocol import Layout, Settings
+
+    layout = Layout(tmp_path / "wd")
+
+    def evaluated(variant: str, task: int, successes: list[bool]) -> list[Path]:
+        d = layout.eval_dir(variant, task)
+        d.mkdir(parents=True)
+        videos = []
+        for i, _ in enumerate(successes):
+            videos.append(d / f"eval_episode_{i}.mp4")
+            with av.open(str(videos[-1]), "w") as c:
+                stream = c.add_stream("mpeg4", rate=10)
+                stream.width = stream.height = 32
+                stream.pix_fmt = "yuv420p"
+                for k in range(8):
+                    frame = np.full((32, 32, 3), 30 * k, dtype=np.uint8)
+                    c.mux(stream.encode(av.VideoFrame.from_ndarray(frame, format="rgb24")))
+                c.mux(stream.encode())
+        metrics = {"successes": successes, "video_paths": [str(v) for v in videos]}
+        (d / "eval_info.json").write_text(json.dumps({"per_task": [{"metrics": metrics}]}))
+        return videos
+
+    s = Settings(task_ids=[0, 1])
+    for t in (0, 1):
+        evaluated("hiervla", t, [True, True])
+    assert contact_sheet(layout, s, tmp_path / "a.png") is None  # no failure anywhere yet: no sheet
+    evaluated("hiervla@nas2", 0, [True, True])
+    evaluated("hiervla@nas5", 1, [True, False])
+    evaluated("hiervla@nas10", 0, [False])  # later in the sweep's order than nas5
+    out = contact_sheet(layout, s, tmp_path / "b.png")
+    assert out is not None and out.stat().st_size > 1000
+    from matplotlib.figure import Figure
+
+    titles, real_savefig = [], Figure.savefig
+
+    def record(fig, *args, **kwargs):  # the row titles, as drawn
+        titles.extend(ax.get_title(loc="left") for ax in fig.axes if ax.get_title(loc="left"))
+        return real_savefig(fig, *args, **kwargs)
+
+    monkeypatch.setattr(Figure, "savefig", record)
+    contact_sheet(layout, s, tmp_path / "c.png")
+    assert titles == ["success, task 0, n_action_steps 1", "failure, task 1, n_action_steps 5"], titles

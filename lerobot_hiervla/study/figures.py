@@ -7,7 +7,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from lerobot_hiervla.study.evaluate import eval_info
-from lerobot_hiervla.study.protocol import Layout, Settings
+from lerobot_hiervla.study.protocol import NAS_SWEEP, Layout, Settings
 
 
 def _plt():
@@ -73,16 +73,19 @@ def _frames(video: str, n: int):
 
 
 def contact_sheet(layout: Layout, s: Settings, path: Path, n_frames: int = 6) -> Path | None:
-    """First HierVLA task with both outcomes among its rendered episodes: one row each."""
+    """One successful and one failed HierVLA episode of the final checkpoint, one row each: the first task of
+    the plain evaluation with each outcome, else (a checkpoint that fails nothing at `n_action_steps` 1) from
+    its `n_action_steps` sweep, in the sweep's order; each row's title names the task and the setting."""
     picked = {}
-    for t in s.task_ids:
-        info = eval_info(layout, "hiervla", t)
-        if not info or not info.get("per_task"):
-            continue
-        m = info["per_task"][0]["metrics"]
-        for ok, video in zip(m.get("successes", []), m.get("video_paths", []), strict=False):
-            if Path(video).is_file():
-                picked.setdefault(bool(ok), (t, video))
+    for variant in ["hiervla", *(f"hiervla@nas{k}" for k in NAS_SWEEP[1:])]:
+        for t in s.task_ids:
+            info = eval_info(layout, variant, t)
+            if not info or not info.get("per_task"):
+                continue
+            m = info["per_task"][0]["metrics"]
+            for ok, video in zip(m.get("successes", []), m.get("video_paths", []), strict=False):
+                if Path(video).is_file():
+                    picked.setdefault(bool(ok), (variant, t, video))
         if len(picked) == 2:
             break
     if len(picked) < 2:
@@ -90,11 +93,13 @@ def contact_sheet(layout: Layout, s: Settings, path: Path, n_frames: int = 6) ->
     plt = _plt()
     fig, axes = plt.subplots(2, n_frames, figsize=(1.6 * n_frames, 3.6))
     for row, ok in enumerate((True, False)):
-        t, video = picked[ok]
+        variant, t, video = picked[ok]
         for col, frame in enumerate(_frames(video, n_frames)):
             axes[row, col].imshow(frame)
             axes[row, col].axis("off")
-        axes[row, 0].set_title(f"{'success' if ok else 'failure'}, task {t}", fontsize=8, loc="left")
+        setting = variant.partition("@nas")[2] or "1"
+        axes[row, 0].set_title(f"{'success' if ok else 'failure'}, task {t}, n_action_steps {setting}",
+                               fontsize=8, loc="left")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
