@@ -335,3 +335,30 @@ def test_the_contact_sheet_takes_its_failure_from_the_sweep_when_the_plain_evalu
     monkeypatch.setattr(Figure, "savefig", record)
     contact_sheet(layout, s, tmp_path / "c.png")
     assert titles == ["success, task 0, n_action_steps 1", "failure, task 1, n_action_steps 5"], titles
+
+
+def test_the_learning_curve_draws_only_checkpoints_evaluated_on_every_task_and_names_the_rest(tmp_path):
+    from lerobot_hiervla.study.report import curve, variant_results
+    from lerobot_hiervla.study.protocol import Layout
+
+    layout = Layout(tmp_path / "wd")
+    run = layout.run("smolvla")
+    run.mkdir(parents=True)
+    # checkpoint 300's files were deleted (an extra checkpoint): it can never be evaluated, so it is not missing
+    (run / "state.json").write_text(json.dumps({
+        "steps_reached": 400, "checkpoint_times": {"40": 100.0, "200": 500.0, "300": 700.0, "400": 900.0},
+        "checkpoints": {"40": "a", "200": "b", "400": "c"}}))
+
+    def evaluated(variant: str, task: int, successes: list[bool]) -> None:
+        d = layout.eval_dir(variant, task)
+        d.mkdir(parents=True)
+        (d / "eval_info.json").write_text(json.dumps({"per_task": [{"metrics": {"successes": successes}}]}))
+
+    for t in (0, 1):
+        evaluated("smolvla", t, [True, True])
+        evaluated("smolvla@step40", t, [False, t == 1])
+    evaluated("smolvla@step200", 0, [True, True])  # task 1 of step 200 not evaluated yet
+    final = variant_results(layout, "smolvla", [0, 1])
+    points, missing = curve(layout, "smolvla", [0, 1], final)
+    assert [(p["step"], p["success_rate"], p["episodes"]) for p in points] == [(40, 0.25, 4), (400, 1.0, 4)]
+    assert [p["train_wall_s"] for p in points] == [100.0, 900.0] and missing == [200]

@@ -38,6 +38,14 @@ def task_success(info: dict) -> tuple[int, int]:
     return sum(succ), len(succ)
 
 
+def curve_policies(layout: Layout, policies: list[str], task_ids) -> list[str]:
+    """The policies that get a learning curve: HierVLA and the peer with the highest final success (ties: the
+    order of `policies`)."""
+    peers = [p for p in policies if base_policy(p) != "hiervla"]
+    best = max(peers, key=lambda p: variant_success(layout, p, task_ids)[0], default=None)
+    return [p for p in policies if p == "hiervla"] + ([best] if best else [])
+
+
 def variant_success(layout: Layout, variant: str, task_ids) -> tuple[int, int, int]:
     """(successes, episodes, tasks evaluated) over the tasks of `variant` evaluated so far."""
     s = n = k = 0
@@ -135,7 +143,4 @@ class Evaluator:
         return skipped
 
     def curve_policies(self, ready: dict) -> list[str]:
-        """HierVLA and the peer with the highest final success (ties: the order of --policies)."""
-        peers = [p for p in ready if base_policy(p) != "hiervla"]
-        best = max(peers, key=lambda p: variant_success(self.L, p, self.s.task_ids)[0], default=None)
-        return [p for p in ready if p == "hiervla"] + ([best] if best else [])
+        return curve_policies(self.L, list(ready), self.s.task_ids)

@@ -13,7 +13,7 @@ import shlex
 from pathlib import Path
 
 from lerobot_hiervla.study.data import demos_command, training_records
-from lerobot_hiervla.study.evaluate import STATS_FILE, eval_info, task_success
+from lerobot_hiervla.study.evaluate import STATS_FILE, curve_policies, eval_info, task_success
 from lerobot_hiervla.study.ledger import Ledger
 from lerobot_hiervla.study.probe import PROBE_FILE, per_policy
 from lerobot_hiervla.study.protocol import (
@@ -79,23 +79,28 @@ def variant_results(layout: Layout, variant: str, task_ids) -> dict:
             "tasks_evaluated": len(per_task), "vlm_calls_per_episode": round(sum(vlm) / len(vlm), 2) if vlm else None}
 
 
-def curve(layout: Layout, policy: str, task_ids, final: dict) -> list[dict]:
-    """(training wall s, steps, success) per evaluated checkpoint; HierVLA's time includes stage 1."""
+def curve(layout: Layout, policy: str, task_ids, final: dict) -> tuple[list[dict], list[int]]:
+    """(points, missing): (training wall s, steps, success) per checkpoint evaluated on every task (HierVLA's
+    time includes stage 1), and the steps of the intermediate checkpoints that are not, so a curve that is
+    still being evaluated is never drawn from some of the tasks."""
     runs = [f"{policy}/stage1", f"{policy}/stage2"] if base_policy(policy) == "hiervla" else [policy]
     offset = sum(json.loads((layout.run(r) / "state.json").read_text()).get("wall_s", 0)
                  for r in runs[:-1] if (layout.run(r) / "state.json").exists())
     state_p = layout.run(runs[-1]) / "state.json"
     if not state_p.exists():
-        return []
+        return [], []
     state = json.loads(state_p.read_text())
-    points = []
+    points, missing = [], []
+    kept = state.get("checkpoints", state.get("checkpoint_times", {}))  # a deleted checkpoint is never evaluated
     for step, t in sorted(state.get("checkpoint_times", {}).items(), key=lambda kv: int(kv[0])):
         is_last = int(step) == state.get("steps_reached")
         r = final if is_last else variant_results(layout, f"{policy}@step{int(step)}", task_ids)
-        if r.get("episodes"):
+        if r.get("episodes") and r["tasks_evaluated"] == len(task_ids):
             points.append({"step": int(step), "train_wall_s": round(offset + t, 1), "success_rate": r["success_rate"],
                            "episodes": r["episodes"]})
-    return points
+        elif not is_last and step in kept:
+            missing.append(int(step))
+    return points, missing
 
 
 def collect(s: Settings, layout: Layout, ledger: Ledger) -> dict:
@@ -112,6 +117,7 @@ def collect(s: Settings, layout: Layout, ledger: Ledger) -> dict:
     for p, flags in s.policy_flags.items():
         res["changes_from_defaults"].setdefault(p, []).extend(
             {"change": f, "reason": "given with --policy-flag for this study"} for f in flags)
+    evaluated = [p for p in s.policies if variant_results(layout, p, s.task_ids)["episodes"]]
     for p in s.policies:
         tr = training_summary(layout, ledger, p)
         ev = variant_results(layout, p, s.task_ids)
@@ -129,9 +135,12 @@ def collect(s: Settings, layout: Layout, ledger: Ledger) -> dict:
                                   f"(the policy's telemetry recorded fewer) on tasks {short}")
         if base_policy(p) == "hiervla" and ev["episodes"] and ev["vlm_calls_per_episode"] is None:
             res["not_run"].append(f"{p}: VLM calls per episode not recorded (the policy wrote no {STATS_FILE})")
-        pts = curve(layout, p, s.task_ids, ev)
+        pts, missing = curve(layout, p, s.task_ids, ev)
         if len(pts) > 1:
             res["learning_curves"][p] = pts
+        if s.curve and missing and p in curve_policies(layout, evaluated, s.task_ids):
+            res["not_run"].append(f"learning curve of {p}: the checkpoints at steps {missing} are not evaluated on "
+                                  "every task yet")
     if "hiervla" in s.policies:
         for k in NAS_SWEEP:
             r = res["policies"]["hiervla"]["eval"] if k == 1 else variant_results(layout, f"hiervla@nas{k}", s.task_ids)
