@@ -42,9 +42,9 @@ def _run_group(cmd, env, timeout: int) -> subprocess.CompletedProcess:
 
 def _launch_env(**extra: str) -> dict[str, str]:
     """The environment of a launched run: offline, one thread per process, and the processes' gloo group
-    on the loopback device, so the test never depends on how the machine's host name resolves."""
-    return {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1", "MASTER_ADDR": "127.0.0.1",
-            "GLOO_SOCKET_IFNAME": "lo", **extra}
+    on the loopback device (torchrun's rendezvous is on 127.0.0.1 too, `--master_addr`), so the test never
+    depends on how the machine's host name resolves."""
+    return {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1", "GLOO_SOCKET_IFNAME": "lo", **extra}
 
 
 def _free_port() -> int:

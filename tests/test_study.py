@@ -322,8 +322,6 @@ def test_the_contact_sheet_takes_its_failure_from_the_sweep_when_the_plain_evalu
     evaluated("hiervla@nas2", 0, [True, True])
     evaluated("hiervla@nas5", 1, [True, False])
     evaluated("hiervla@nas10", 0, [False])  # later in the sweep's order than nas5
-    out = contact_sheet(layout, s, tmp_path / "b.png")
-    assert out is not None and out.stat().st_size > 1000
     from matplotlib.figure import Figure
 
     titles, real_savefig = [], Figure.savefig
@@ -333,7 +331,8 @@ def test_the_contact_sheet_takes_its_failure_from_the_sweep_when_the_plain_evalu
         return real_savefig(fig, *args, **kwargs)
 
     monkeypatch.setattr(Figure, "savefig", record)
-    contact_sheet(layout, s, tmp_path / "c.png")
+    out = contact_sheet(layout, s, tmp_path / "b.png")
+    assert out is not None and out.stat().st_size > 1000
     assert titles == ["success, task 0, n_action_steps 1", "failure, task 1, n_action_steps 5"], titles
 
 

@@ -136,11 +136,8 @@ class Evaluator:
                          for t in self.s.task_ids]
         self.run_jobs(jobs)
         if self.s.curve:  # the best peer is known once the final evaluations are in
-            jobs = [(f"{p}@step{step}", p, ck, t) for p in self.curve_policies(ready)
+            jobs = [(f"{p}@step{step}", p, ck, t) for p in curve_policies(self.L, list(ready), self.s.task_ids)
                     for step, ck in list(checkpoints(final_run_dir(self.L, p)).items())[:-1]  # last = final
                     for t in self.s.task_ids]
             self.run_jobs(jobs)
         return skipped
-
-    def curve_policies(self, ready: dict) -> list[str]:
-        return curve_policies(self.L, list(ready), self.s.task_ids)

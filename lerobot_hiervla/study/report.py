@@ -117,10 +117,11 @@ def collect(s: Settings, layout: Layout, ledger: Ledger) -> dict:
     for p, flags in s.policy_flags.items():
         res["changes_from_defaults"].setdefault(p, []).extend(
             {"change": f, "reason": "given with --policy-flag for this study"} for f in flags)
-    evaluated = [p for p in s.policies if variant_results(layout, p, s.task_ids)["episodes"]]
+    finals = {p: variant_results(layout, p, s.task_ids) for p in s.policies}
+    with_curve = curve_policies(layout, [p for p, r in finals.items() if r["episodes"]], s.task_ids) if s.curve else []
     for p in s.policies:
         tr = training_summary(layout, ledger, p)
-        ev = variant_results(layout, p, s.task_ids)
+        ev = finals[p]
         res["policies"][p] = {"training": tr, "train_wall_s": round(sum(r["wall_s"] for r in tr.values()), 1),
                               "train_steps": {k: v["steps"] for k, v in tr.items()}, "eval": ev,
                               "diverged_runs": [{**d, "wall_s": round(ledger.wall_s(d["run"]), 1)}
@@ -138,7 +139,7 @@ def collect(s: Settings, layout: Layout, ledger: Ledger) -> dict:
         pts, missing = curve(layout, p, s.task_ids, ev)
         if len(pts) > 1:
             res["learning_curves"][p] = pts
-        if s.curve and missing and p in curve_policies(layout, evaluated, s.task_ids):
+        if missing and p in with_curve:
             res["not_run"].append(f"learning curve of {p}: the checkpoints at steps {missing} are not evaluated on "
                                   "every task yet")
     if "hiervla" in s.policies:

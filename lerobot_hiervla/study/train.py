@@ -6,8 +6,8 @@ the budget; training then resumes from that checkpoint with `--steps=<target>` (
 the target; only the calibration steps ran under a schedule scaled to themselves) and `--save_freq` giving
 `n_checkpoints` checkpoints. At each checkpoint the pace since the previous one is measured; a plan that
 would overrun the budget, or end more than 10 % short of it, is corrected there (up to `MAX_REPLANS`
-restarts); a short segment whose next regular checkpoint is beyond its first half saves every quarter to half of itself, so it
-too is measured and corrected (those extra checkpoints are deleted once a newer one exists). A deadline
+restarts); a short segment whose next regular checkpoint is beyond its first half saves every quarter to half
+of itself, so it too is measured and corrected (those extra checkpoints are deleted once a newer one exists). A deadline
 stops the trainer when the budget is spent, keeping the last checkpoint; the training it cut after that
 checkpoint is in no model, so that time is given back once (`refund_s` in the state) and the run resumes
 from the checkpoint with the steps that fit; a segment cut by the study's end before the run's first checkpoint
