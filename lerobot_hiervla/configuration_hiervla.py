@@ -102,6 +102,11 @@ class HierVLAConfig(PreTrainedConfig):
     # state, k, waypoints) attend only among themselves, so their keys/values are computed once per
     # low-level call instead of once per Euler step (the action tokens still see everything).
     low_level_attention: str = "full"
+    # What the low level is told about the current skill. "waypoints" (the method): the decoder's waypoints
+    # relative to the current state, with their time-to-go. "skill": the skill embedding z itself, one token,
+    # and no waypoints; an ablation of the waypoint interface (the decoder is still trained, so both levels
+    # see the same losses, but its output no longer reaches the low level).
+    low_level_conditioning: str = "waypoints"
     num_denoise_steps: int = 10  # Euler steps at inference (paper: 10)
     # Beta(1.5, 1.0) timestep sampling over [0.001, 1], the openpi/SmolVLA convention.
     time_sampling_beta_alpha: float = 1.5
@@ -239,6 +244,9 @@ class HierVLAConfig(PreTrainedConfig):
         )
         need(self.low_level_attention in ("full", "prefix"),
              f"low_level_attention={self.low_level_attention!r}; expected 'full' or 'prefix'.")
+        need(self.low_level_conditioning in ("waypoints", "skill"),
+             f"low_level_conditioning={self.low_level_conditioning!r}; expected 'waypoints' (the method) or "
+             f"'skill' (z instead of waypoints, an ablation).")
         need(self.snn_temperature > 0, f"snn_temperature={self.snn_temperature} must be > 0.")
         need(
             self.traj_similarity_bandwidth > 0,

@@ -1,7 +1,8 @@
 """Low level: waypoint-conditioned conditional flow matching over an action chunk (transformer denoiser).
 
 Inputs per control step: wrist image, proprioception, low-level timestep k, and the predicted waypoints
-relative to the current state with their time-to-go. Convention (openpi / LeRobot's flow_matching):
+relative to the current state with their time-to-go (or, with `low_level_conditioning="skill"`, the skill
+embedding z in their place: the waypoint-interface ablation). Convention (openpi / LeRobot's flow_matching):
 x_t = t * noise + (1 - t) * actions, target velocity u = noise - actions, sampling integrates from t = 1
 to t = 0 with `euler_integrate`.
 """
@@ -164,9 +165,12 @@ class LowLevelPolicy(nn.Module):
         self.wrist = WristEncoder(d, config.wrist_image_size, config.wrist_encoder_weights)
         self.state_in = nn.Linear(state_dim, d)
         self.k_in = nn.Linear(TIME_EMB_DIM, d)
-        # A waypoint token: (relative waypoint, time-to-go features) + which query it is.
-        self.waypoint_in = nn.Linear(state_dim + TIME_EMB_DIM, d)
-        self.query_id = nn.Parameter(torch.randn(1, self.n_queries, d) * 0.02)
+        self.uses_waypoints = config.low_level_conditioning == "waypoints"
+        if self.uses_waypoints:  # a waypoint token: (relative waypoint, time-to-go features) + which query it is
+            self.waypoint_in = nn.Linear(state_dim + TIME_EMB_DIM, d)
+            self.query_id = nn.Parameter(torch.randn(1, self.n_queries, d) * 0.02)
+        else:  # only what is used exists: an unused parameter breaks multi-process (DDP) training
+            self.skill_in = nn.Linear(config.skill_dim, d)
         self.denoiser = FlowDenoiser(
             action_dim, config.chunk_size, d, config.low_level_layers, config.low_level_heads, config.low_level_dropout,
             config.low_level_attention,
@@ -174,19 +178,26 @@ class LowLevelPolicy(nn.Module):
         self.chunk = config.chunk_size
         self.action_dim = action_dim
 
-    def condition(self, wrist: Tensor, state: Tensor, k: Tensor, waypoints: Tensor) -> Tensor:
-        """Conditioning tokens (B, C, D). waypoints (B, Q, S) absolute (normalised); k (B,)."""
-        relative = waypoints - state[:, None]  # (B, Q, S): where to go, seen from here
-        qt = torch.as_tensor(self.config.waypoint_query_times, device=state.device)
-        to_go = qt[None] - k[:, None]  # (B, Q) steps until each waypoint (may be <= 0 near the end)
-        tg = time_features(to_go.flatten(), self.horizon).view(*to_go.shape, -1)  # (B, Q, E)
-        wp_tok = self.waypoint_in(torch.cat([relative, tg], dim=-1)) + self.query_id  # (B, Q, D)
+    def condition(self, wrist: Tensor, state: Tensor, k: Tensor, waypoints: Tensor | None,
+                  z: Tensor | None = None) -> Tensor:
+        """Conditioning tokens (B, C, D). waypoints (B, Q, S) absolute (normalised); k (B,); z (B, d), read only
+        with `low_level_conditioning="skill"`, where waypoints are not read."""
+        if self.uses_waypoints:
+            relative = waypoints - state[:, None]  # (B, Q, S): where to go, seen from here
+            qt = torch.as_tensor(self.config.waypoint_query_times, device=state.device)
+            to_go = qt[None] - k[:, None]  # (B, Q) steps until each waypoint (may be <= 0 near the end)
+            tg = time_features(to_go.flatten(), self.horizon).view(*to_go.shape, -1)  # (B, Q, E)
+            skill_tokens = self.waypoint_in(torch.cat([relative, tg], dim=-1)) + self.query_id  # (B, Q, D)
+        else:
+            if z is None:
+                raise ValueError("low_level_conditioning='skill' conditions on z: pass condition(..., z=z) (B, d).")
+            skill_tokens = self.skill_in(z)[:, None]  # (B, 1, D)
         return torch.cat(
             [
                 self.wrist(wrist),  # (B, g*g, D)
                 self.state_in(state)[:, None],  # (B, 1, D)
                 self.k_in(time_features(k, self.horizon))[:, None],  # (B, 1, D)
-                wp_tok,
+                skill_tokens,
             ],
             dim=1,
         )

@@ -294,7 +294,7 @@ class HierVLAPolicy(PreTrainedPolicy):
         waypoints = self.waypoint_decoder(**inputs)
         pose, grip = waypoint_losses(waypoints, targets, self.state_features.pose_dims)
         current = inputs["history"][:, -1]  # (B, F): the state features of frame t
-        cond = self.low_level.condition(batch[cfg.wrist_camera_key], current, inputs["k"], waypoints)
+        cond = self.low_level.condition(batch[cfg.wrist_camera_key], current, inputs["k"], waypoints, z=z)
         pad = batch.get("action_is_pad")
         v_pred, v_target = self.low_level.loss_terms(cond, batch[ACTION], pad)
         flow = masked_flow_loss(v_pred, v_target, pad)
@@ -409,8 +409,9 @@ class HierVLAPolicy(PreTrainedPolicy):
         history = torch.stack(list(episode.history), dim=1)  # (B, h, F) state features, oldest first
         state = history[:, -1]  # (B, F): the current step's
         k_t = torch.full((state.shape[0],), k, dtype=torch.long, device=state.device)
-        waypoints = self.waypoint_decoder(episode.z, history, k_t, self.config.waypoint_query_times)
-        cond = self.low_level.condition(batch[self.config.wrist_camera_key], state, k_t, waypoints)
+        waypoints = (self.waypoint_decoder(episode.z, history, k_t, self.config.waypoint_query_times)
+                     if self.low_level.uses_waypoints else None)  # the skill-conditioned ablation never reads them
+        cond = self.low_level.condition(batch[self.config.wrist_camera_key], state, k_t, waypoints, z=episode.z)
         if episode.noise is None:  # seeded by the run's seed and the episode's first state: the same
             # actions whether tasks run one after another or in parallel threads
             seed = (torch.initial_seed() * 1_000_003 + zlib.crc32(history[:, 0].cpu().numpy().tobytes())) % 2**63

@@ -285,3 +285,44 @@ def test_changing_the_waypoints_changes_the_actions(tiny_vlm, tiny_dataset, stag
     # ... and steered by the waypoints (at random weights the two subgoal tokens move every action; a
     # low level that dropped them would give exactly `here`)
     assert (here - there).abs().mean() > 1e-2, (here - there).abs().mean()
+
+
+def test_the_skill_conditioned_ablation_reads_z_and_ignores_the_waypoints(tiny_vlm, tiny_dataset, stage1_checkpoint):
+    """low_level_conditioning='skill' (the waypoint-interface ablation): the low level sees z, not the
+    waypoints, trains its z input in stage 2, and a whole select_action runs."""
+    cfg = tiny_config(tiny_vlm, stage="control", skill_checkpoint=str(stage1_checkpoint),
+                      low_level_conditioning="skill")
+    policy = make_tiny_policy(cfg, tiny_dataset)
+    low = policy.low_level
+    assert not hasattr(low, "waypoint_in") and not hasattr(low, "query_id")  # nothing unused (DDP)
+    batch = train_batch(cfg, tiny_dataset, [5, 50])
+    loss, _ = policy.forward(batch)
+    loss.backward()
+    assert low.skill_in.weight.grad is not None and low.skill_in.weight.grad.abs().sum() > 0
+    assert low.skill_in.weight in set(policy.get_optim_params())
+    policy.eval()
+    state = policy.state_features(batch["observation.state"])
+    k = torch.tensor([0, 0])
+    waypoints = state[:, None].repeat(1, len(cfg.waypoint_query_times), 1)
+    z = torch.nn.functional.normalize(torch.randn(2, cfg.skill_dim), dim=-1)
+    noise = torch.randn(2, cfg.chunk_size, cfg.action_dim)
+    wrist = batch[cfg.wrist_camera_key]
+    with torch.no_grad():
+        here = low.sample(low.condition(wrist, state, k, waypoints, z=z), noise=noise)
+        moved_waypoints = low.sample(low.condition(wrist, state, k, waypoints + 2.0, z=z), noise=noise)
+        other_skill = low.sample(low.condition(wrist, state, k, waypoints, z=z.flip(0)), noise=noise)
+    torch.testing.assert_close(here, moved_waypoints)  # the waypoints do not reach it ...
+    assert (here - other_skill).abs().mean() > 1e-2  # ... and z does
+    with pytest.raises(ValueError, match="z=z"):
+        low.condition(wrist, state, k, waypoints)
+    policy.reset()
+    raw = torch.utils.data.default_collate([tiny_dataset[5]])
+    obs = {key: v for key, v in preprocess(cfg, tiny_dataset, raw).items() if key.startswith("observation")}
+    with torch.no_grad():
+        action = policy.select_action(obs)
+    assert action.shape == (1, cfg.action_dim) and torch.isfinite(action).all()
+
+
+def test_an_unknown_low_level_conditioning_is_refused():
+    with pytest.raises(ValueError, match="low_level_conditioning='wp'.*'waypoints'"):
+        HierVLAConfig(low_level_conditioning="wp")

@@ -441,3 +441,45 @@ def test_a_run_whose_loss_goes_nan_is_stopped_and_trained_again_only_with_other_
     assert (f"- act.diverged-1: the training loss became non-finite at step {nan_from} with --policy.optimizer_lr=3e-3; "
             "set aside and trained again from zero with the flags under 'Changes from each policy's defaults' "
             f"(its {spent:.0f} s are not charged to the new run).") in (tmp_path / "results" / "README.md").read_text()
+
+
+def test_a_low_level_ablation_trains_stage_2_from_hiervlas_own_stage_1(tmp_path, monkeypatch):
+    """hiervla_nowp changes only the low level: its stage 2 starts from HierVLA's stage-1 checkpoint (trained once,
+    with HierVLA's flags) and gets what HierVLA's stage 2 gets; an ablation of the skill space trains its own."""
+    from lerobot_hiervla.study.ledger import Ledger
+    from lerobot_hiervla.study.protocol import Layout, Settings
+    from lerobot_hiervla.study.train import Trainer, run_names, training_summary
+
+    layout = Layout(tmp_path / "wd")
+    ledger = Ledger(tmp_path / "ledger.jsonl")
+    calls = []
+
+    def fake_run(self, name, flags, budget_s):
+        done = ledger.records(name)
+        calls.append((name, flags, budget_s, bool(done)))
+        if not done:  # trains: 90 % of its budget, one checkpoint
+            _checkpoint(layout.run(name) / "train", 100)
+            (layout.run(name) / "train" / "checkpoints" / "last" / "pretrained_model" / "train_config.json").write_text("{}")
+            ledger.add(run=name, kind="train", wall_s=0.9 * budget_s)
+        return {"done": True}
+
+    monkeypatch.setattr(Trainer, "run", fake_run)
+    s = Settings(train_minutes=60, policy_flags={"hiervla": ["--policy.skill_stage_lr=1e-3"],
+                                                 "hiervla_nowp": ["--policy.control_stage_lr=1e-4"]})
+    trainer = Trainer(s, layout, ledger, say=lambda msg: None)
+    trainer.train_policy("hiervla")
+    trainer.train_policy("hiervla_nowp")
+    trainer.train_policy("hiervla_snn0")
+    names = [c[0] for c in calls]
+    assert names == ["hiervla/stage1", "hiervla/stage2", "hiervla/stage1", "hiervla_nowp/stage2",
+                     "hiervla_snn0/stage1", "hiervla_snn0/stage2"]
+    (_, hv_flags, s1_budget, _), hv_s2, (_, again_flags, _, reused), nowp_s2, (_, snn_flags, _, _), _ = calls
+    assert reused and again_flags == hv_flags  # the same run with the same flags: skipped, not retrained
+    assert "--policy.low_level_conditioning=skill" not in hv_flags and "--policy.control_stage_lr=1e-4" not in hv_flags
+    assert "--policy.snn_loss_weight=0" in snn_flags
+    checkpoint = f"--policy.skill_checkpoint={layout.run('hiervla/stage1') / 'train/checkpoints/last/pretrained_model'}"
+    assert checkpoint in nowp_s2[1] and "--policy.low_level_conditioning=skill" in nowp_s2[1]
+    assert "--policy.control_stage_lr=1e-4" in nowp_s2[1]
+    assert nowp_s2[2] == pytest.approx(hv_s2[2]) == pytest.approx(3600 - 0.9 * s1_budget)  # the same stage-2 budget
+    assert run_names("hiervla_nowp") == ["hiervla/stage1", "hiervla_nowp/stage2"]
+    assert list(training_summary(layout, ledger, "hiervla_nowp")) == ["hiervla/stage1", "hiervla_nowp/stage2"]

@@ -89,7 +89,7 @@ def _module_calls(policy, batch, k: int) -> dict[str, Callable[[], object]]:
     dev = state.device
     k_t = torch.full((state.shape[0],), k, dtype=torch.long, device=dev)
     waypoints = policy.waypoint_decoder(episode.z, history, k_t, cfg.waypoint_query_times)
-    cond = low.condition(batch[cfg.wrist_camera_key], state, k_t, waypoints)
+    cond = low.condition(batch[cfg.wrist_camera_key], state, k_t, waypoints, z=episode.z)
     x = torch.randn(state.shape[0], cfg.chunk_size, cfg.action_dim, device=dev)
     times = [torch.full((state.shape[0],), 1.0 - i / cfg.num_denoise_steps, device=dev)
              for i in range(cfg.num_denoise_steps)]
@@ -102,7 +102,7 @@ def _module_calls(policy, batch, k: int) -> dict[str, Callable[[], object]]:
         return [net(cond, x, t) for t in times]
 
     return {"waypoint_decoder": lambda: policy.waypoint_decoder(episode.z, history, k_t, cfg.waypoint_query_times),
-            "condition": lambda: low.condition(batch[cfg.wrist_camera_key], state, k_t, waypoints),
+            "condition": lambda: low.condition(batch[cfg.wrist_camera_key], state, k_t, waypoints, z=episode.z),
             "denoiser": denoise}
 
 

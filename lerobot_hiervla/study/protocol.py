@@ -22,9 +22,14 @@ ABLATIONS = {
     "hiervla_snn0": ["--policy.snn_loss_weight=0"],
     "hiervla_h5": ["--policy.skill_horizon=5"],
     "hiervla_h20": ["--policy.skill_horizon=20"],
+    # The waypoint interface: the low level conditioned on z itself instead of the decoder's waypoints.
+    "hiervla_nowp": ["--policy.low_level_conditioning=skill"],
     # The low level whose conditioning is computed once per call: does the faster design cost success?
     "hiervla_prefix": ["--policy.low_level_attention=prefix"],
 }
+# Ablations that change only the low level: they start stage 2 from HierVLA's own stage-1 checkpoint, so
+# the one thing that differs from HierVLA is the change itself (and their stage 2 gets HierVLA's stage-2 budget).
+SHARED_STAGE1 = ("hiervla_nowp", "hiervla_prefix")
 KNOWN_POLICIES = POLICIES + tuple(ABLATIONS)
 NAS_SWEEP = (1, 2, 3, 5, 10)  # Table II: executed low-level steps per chunk (chunk size 10)
 STEPS = ("demos", "probe", "train", "eval", "report")  # the order they run in

@@ -17,10 +17,10 @@ from lerobot_hiervla.study.evaluate import STATS_FILE, curve_policies, eval_info
 from lerobot_hiervla.study.ledger import Ledger
 from lerobot_hiervla.study.probe import PROBE_FILE, per_policy
 from lerobot_hiervla.study.protocol import (
-    ABLATIONS, CHANGES, EVAL_OVERRIDES, NAS_SWEEP, Layout, Settings, base_policy,
+    ABLATIONS, CHANGES, EVAL_OVERRIDES, NAS_SWEEP, SHARED_STAGE1, Layout, Settings, base_policy,
 )
 from lerobot_hiervla.study.divergence import diverged_runs
-from lerobot_hiervla.study.train import training_summary
+from lerobot_hiervla.study.train import run_names, training_summary
 
 
 def machine() -> dict:
@@ -83,7 +83,7 @@ def curve(layout: Layout, policy: str, task_ids, final: dict) -> tuple[list[dict
     """(points, missing): (training wall s, steps, success) per checkpoint evaluated on every task (HierVLA's
     time includes stage 1), and the steps of the intermediate checkpoints that are not, so a curve that is
     still being evaluated is never drawn from some of the tasks."""
-    runs = [f"{policy}/stage1", f"{policy}/stage2"] if base_policy(policy) == "hiervla" else [policy]
+    runs = run_names(policy)
     offset = sum(json.loads((layout.run(r) / "state.json").read_text()).get("wall_s", 0)
                  for r in runs[:-1] if (layout.run(r) / "state.json").exists())
     state_p = layout.run(runs[-1]) / "state.json"
@@ -246,6 +246,10 @@ def markdown(res: dict, s: Settings, layout: Layout) -> str:
                     lines.append(f"- {run}: cuts lost {t['refund_s']:.0f} s of training that is in no model (after "
                                  "its last checkpoint, or before its first); that time was given back and the run "
                                  "resumed from its checkpoint or started again (the wall-clock above includes it).")
+    for p in res["policies"]:
+        if p in SHARED_STAGE1:
+            lines.append(f"- {p}: changes only the low level, so its stage 2 starts from HierVLA's own stage 1 "
+                         "(hiervla/stage1, its steps and seconds counted in this row too) and gets the same budget.")
     for p, r in res["policies"].items():
         for d in r.get("diverged_runs", []):
             changed = d["changed_flags"]

@@ -37,7 +37,7 @@ from lerobot_hiervla.study.divergence import (
 )
 from lerobot_hiervla.study.ledger import Ledger, log_segments, run_logged, tail
 from lerobot_hiervla.study.protocol import (
-    HIERVLA_STAGE1_SHARE, REPO_ID, Layout, Settings, base_policy, bin_path, hiervla_stage_flags,
+    HIERVLA_STAGE1_SHARE, REPO_ID, SHARED_STAGE1, Layout, Settings, base_policy, bin_path, hiervla_stage_flags,
     subprocess_env, train_flags, training_episodes,
 )
 
@@ -458,11 +458,12 @@ class Trainer:
         flags = train_flags(policy, self.s, self.L)
         if base_policy(policy) != "hiervla":
             return {"runs": {"train": self.run(policy, flags, budget)}}
-        s1 = self.run(f"{policy}/stage1", [*flags, *hiervla_stage_flags("skill", None, self.L)],
-                      budget * HIERVLA_STAGE1_SHARE)
-        skill = last_checkpoint(self.L.run(f"{policy}/stage1") / "train")
+        stage1 = run_names(policy)[0]
+        s1_flags = train_flags("hiervla", self.s, self.L) if policy in SHARED_STAGE1 else flags
+        s1 = self.run(stage1, [*s1_flags, *hiervla_stage_flags("skill", None, self.L)], budget * HIERVLA_STAGE1_SHARE)
+        skill = last_checkpoint(self.L.run(stage1) / "train")
         # stage 1's given-back time is not stage 2's to pay: only its training time counts against the budget
-        s2_budget = budget - (self.ledger.wall_s(f"{policy}/stage1") - s1.get("refund_s", 0.0))
+        s2_budget = budget - (self.ledger.wall_s(stage1) - s1.get("refund_s", 0.0))
         s2 = self.run(f"{policy}/stage2", [*flags, *hiervla_stage_flags("control", skill, self.L)], s2_budget)
         return {"runs": {"stage1": s1, "stage2": s2}}
 
@@ -473,8 +474,11 @@ def final_run_dir(layout: Layout, policy: str) -> Path:
 
 
 def run_names(policy: str) -> list[str]:
-    """The training runs of `policy`, in order (HierVLA's two stages; one run for the others)."""
-    return [f"{policy}/stage1", f"{policy}/stage2"] if base_policy(policy) == "hiervla" else [policy]
+    """The training runs of `policy`, in order (HierVLA's two stages, the first possibly HierVLA's own; one run
+    for the others)."""
+    if base_policy(policy) != "hiervla":
+        return [policy]
+    return ["hiervla/stage1" if policy in SHARED_STAGE1 else f"{policy}/stage1", f"{policy}/stage2"]
 
 
 def training_summary(layout: Layout, ledger: Ledger, policy: str) -> dict:
