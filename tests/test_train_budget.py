@@ -46,12 +46,13 @@ def _checkpoint(out, step):  # laid out as lerobot-train writes one
     last.symlink_to(d.name)
 
 
-def simulated_lerobot_train(out, clock, before=None, loss=lambda step: 0.5):
+def simulated_lerobot_train(out, clock, before=None, loss=lambda step: 0.5, steal=None):
     """A fake `run_logged(lerobot-train ...)` that takes simulated time: 30 s of start-up, then 0.5 s per step
     from the newest checkpoint in `out` to `--steps` (every `--log_freq` steps a line with `loss(step)`, printed
     as lerobot-train prints it; `stop_when` is asked every
     10 steps, as `run_logged` asks it after each heartbeat), then a checkpoint there. `before(record, heartbeat)`
-    runs first and returns extra seconds the segment spent (a cache build), or raises (the study was stopped)."""
+    runs first and returns extra seconds the segment spent (a cache build), or raises (the study was stopped).
+    `steal(record)` gives the segment's CPU steal share, as `run_logged` measures it (none by default)."""
     from lerobot_hiervla.study import train as train_mod
 
     from lerobot.utils.utils import format_big_number
@@ -79,6 +80,8 @@ def simulated_lerobot_train(out, clock, before=None, loss=lambda step: 0.5):
         progress()
         rec = {**record, "wall_s": wall, "returncode": -15 if early else 0, "stopped_at_deadline": False,
                "stopped_early": early}
+        if steal:
+            rec["cpu_steal"] = steal(record)
         ledger.add(**rec)
         return rec
     return fake
@@ -483,3 +486,37 @@ def test_a_low_level_ablation_trains_stage_2_from_hiervlas_own_stage_1(tmp_path,
     assert nowp_s2[2] == pytest.approx(hv_s2[2]) == pytest.approx(3600 - 0.9 * s1_budget)  # the same stage-2 budget
     assert run_names("hiervla_nowp") == ["hiervla/stage1", "hiervla_nowp/stage2"]
     assert list(training_summary(layout, ledger, "hiervla_nowp")) == ["hiervla/stage1", "hiervla_nowp/stage2"]
+
+
+def test_cpu_stolen_by_other_guests_is_said_and_summarised_per_run(tmp_path, monkeypatch):
+    """Other guests on the host take wall-clock budget from a run: the trainer says so after a segment with
+    notable steal, the run's summary weights each segment's steal by its wall time, and the report notes it."""
+    from lerobot_hiervla.study import train as train_mod
+    from lerobot_hiervla.study.ledger import Ledger
+    from lerobot_hiervla.study.protocol import Layout, Settings
+    from lerobot_hiervla.study.report import steal_notes
+    from lerobot_hiervla.study.train import STEAL_NOTICE, Trainer, training_summary
+
+    clock = [10_000.0]
+    monkeypatch.setattr(train_mod.time, "time", lambda: clock[0])
+    layout = Layout(tmp_path / "wd")
+    out = layout.run("act") / "train"
+    # The calibration ran on an idle host, the rest beside a neighbour that took 30 % of the CPU.
+    monkeypatch.setattr(train_mod, "run_logged", simulated_lerobot_train(
+        out, clock, steal=lambda record: 0.0 if record["kind"] == "calibrate" else 0.3))
+    said = []
+    ledger = Ledger(tmp_path / "ledger.jsonl")
+    state = Trainer(Settings(), layout, ledger, say=said.append).run("act", [], 600.0)
+    assert state["done"]
+    notices = [m for m in said if "steal" in m]
+    assert len(notices) == len(ledger.records("act", kind="train")) >= 1  # the calibration's 0 % is not said
+    assert "30 %" in notices[0] and "act" in notices[0]
+    records = ledger.records("act")
+    expected = sum(r["wall_s"] * r["cpu_steal"] for r in records) / sum(r["wall_s"] for r in records)
+    summary = training_summary(layout, ledger, "act")["act"]
+    assert 0.0 < summary["cpu_steal"] < 0.3 and summary["cpu_steal"] == pytest.approx(expected, abs=1e-3)
+    res = {"policies": {"act": {"training": {"act": summary}},
+                        "smolvla": {"training": {"smolvla": {"cpu_steal": STEAL_NOTICE / 2}}},
+                        "diffusion": {"training": {"diffusion": {"cpu_steal": None}}}}}
+    notes = steal_notes(res)
+    assert len(notes) == 1 and notes[0].startswith("- act:") and f"{100 * summary['cpu_steal']:.0f} %" in notes[0]

@@ -1,7 +1,8 @@
 """Running the real CLIs as child processes, and the ledger of wall-clock time they used.
 
 The ledger (`<workdir>/ledger.jsonl`) gets one line per finished segment: run name, kind (`calibrate`,
-`train`, `eval`, `demos`), wall seconds, the step reached. While a child runs, a heartbeat file
+`train`, `eval`, `demos`), wall seconds, the step reached, and the share of the machine's CPU time that the
+hypervisor gave to other guests meanwhile (steal, from /proc/stat; absent where the kernel does not report it). While a child runs, a heartbeat file
 (`<run>/segment.json`) is rewritten every few seconds; if the study is killed, the next start closes that
 segment into the ledger at its last heartbeat, so resumed studies report the time actually spent.
 
@@ -23,6 +24,36 @@ from lerobot_hiervla.atomic_io import atomic_write_text
 
 HEARTBEAT_S = float(os.environ.get("HIERVLA_STUDY_HEARTBEAT_S", "5"))
 _PR_SET_PDEATHSIG = 1
+PROC_STAT = Path("/proc/stat")
+
+
+def cpu_times(stat: Path = PROC_STAT) -> tuple[int, int] | None:
+    """(all CPU time, stolen CPU time) in clock ticks since boot, summed over the machine's CPUs; None where
+    /proc/stat is missing or has no steal column (not Linux, or a kernel without it)."""
+    try:
+        fields = stat.read_text().splitlines()[0].split()
+    except (OSError, IndexError):
+        return None
+    if fields[:1] != ["cpu"] or len(fields) < 9:  # cpu user nice system idle iowait irq softirq steal ...
+        return None
+    ticks = [int(x) for x in fields[1:9]]  # guest time is already counted in user and nice
+    return sum(ticks), ticks[7]
+
+
+def steal_fraction(start: tuple[int, int] | None, end: tuple[int, int] | None) -> float | None:
+    """The share of CPU time stolen between two `cpu_times` readings (None without both, or no time between).
+
+    A wall-clock budget buys fewer steps while other guests take the cores: this says how many fewer."""
+    if start is None or end is None or end[0] <= start[0]:
+        return None
+    return round((end[1] - start[1]) / (end[0] - start[0]), 3)
+
+
+def mean_steal(records: list[dict]) -> float | None:
+    """Wall-time-weighted steal over the records that have it; None when none does."""
+    timed = [(r["wall_s"], r["cpu_steal"]) for r in records if r.get("cpu_steal") is not None and r.get("wall_s")]
+    total = sum(w for w, _ in timed)
+    return round(sum(w * x for w, x in timed) / total, 3) if total else None
 
 
 def _die_with_parent(sig: int):
@@ -87,10 +118,15 @@ class Ledger:
         record = None
         if hb:
             record = {**hb["record"], "wall_s": round(hb["last"] - hb["start"], 1), "interrupted": True,
-                      "step": hb.get("step")}
+                      "step": hb.get("step"), "cpu_steal": steal_fraction(_ticks(hb.get("cpu_start")),
+                                                                          _ticks(hb.get("cpu_last")))}
             self.add(**record)
         heartbeat.unlink()
         return record
+
+
+def _ticks(x) -> tuple[int, int] | None:  # a `cpu_times` reading back from JSON (a list)
+    return tuple(x) if x else None
 
 
 def log_segments(log: Path) -> list[str]:
@@ -108,11 +144,11 @@ def run_logged(cmd: list[str], log: Path, env: dict, ledger: Ledger, record: dic
     writing).
     `progress()` returns the step reached so far (stored with each beat); `stop_when()`, asked after each
     beat, stops the child early when true. Returns the ledger record: `record` + wall_s, returncode,
-    stopped_at_deadline, stopped_early, step.
+    stopped_at_deadline, stopped_early, step, cpu_steal (see `steal_fraction`).
     """
     log.parent.mkdir(parents=True, exist_ok=True)
     heartbeat.parent.mkdir(parents=True, exist_ok=True)
-    start = time.time()
+    start, cpu_start = time.time(), cpu_times()
     stopped = early = False
     with open(log, "a") as f:
         f.write(f"\n$ {' '.join(cmd)}\n")
@@ -127,7 +163,7 @@ def run_logged(cmd: list[str], log: Path, env: dict, ledger: Ledger, record: dic
                 pass
             now = time.time()
             beat = {"record": record, "start": start, "last": now, "pid": proc.pid,
-                    "step": progress() if progress else None}
+                    "step": progress() if progress else None, "cpu_start": cpu_start, "cpu_last": cpu_times()}
             atomic_write_text(heartbeat, json.dumps(beat))
             early = stop_when is not None and stop_when()
             if early or (deadline is not None and now >= deadline):
@@ -140,7 +176,8 @@ def run_logged(cmd: list[str], log: Path, env: dict, ledger: Ledger, record: dic
                     proc.wait()
                 break
     out = {**record, "cmd": shlex.join(cmd), "wall_s": round(time.time() - start, 1), "returncode": proc.returncode,
-           "stopped_at_deadline": stopped, "stopped_early": early, "step": progress() if progress else None}
+           "stopped_at_deadline": stopped, "stopped_early": early, "step": progress() if progress else None,
+           "cpu_steal": steal_fraction(cpu_start, cpu_times())}
     ledger.add(**out)
     heartbeat.unlink(missing_ok=True)
     return out

@@ -20,7 +20,7 @@ from lerobot_hiervla.study.protocol import (
     ABLATIONS, CHANGES, EVAL_OVERRIDES, NAS_SWEEP, SHARED_STAGE1, Layout, Settings, base_policy,
 )
 from lerobot_hiervla.study.divergence import diverged_runs
-from lerobot_hiervla.study.train import run_names, training_summary
+from lerobot_hiervla.study.train import STEAL_NOTICE, run_names, training_summary
 
 
 def machine() -> dict:
@@ -212,6 +212,14 @@ def probe_table(probe: dict) -> list[str]:
     return lines
 
 
+def steal_notes(res: dict) -> list[str]:
+    """One line per training run during which other guests took a notable share of the CPU (steal)."""
+    return [f"- {run}: the hypervisor gave {100 * t['cpu_steal']:.0f} % of the machine's CPU time to other guests "
+            "while it trained (steal), so its wall-clock budget bought fewer steps than the same budget on an idle "
+            "machine." for r in res["policies"].values() for run, t in r["training"].items()
+            if (t.get("cpu_steal") or 0) >= STEAL_NOTICE]
+
+
 def pct(x) -> str:
     return "–" if x is None else f"{100 * x:.1f}"
 
@@ -246,6 +254,7 @@ def markdown(res: dict, s: Settings, layout: Layout) -> str:
                     lines.append(f"- {run}: cuts lost {t['refund_s']:.0f} s of training that is in no model (after "
                                  "its last checkpoint, or before its first); that time was given back and the run "
                                  "resumed from its checkpoint or started again (the wall-clock above includes it).")
+    lines += steal_notes(res)
     for p in res["policies"]:
         if p in SHARED_STAGE1:
             lines.append(f"- {p}: changes only the low level, so its stage 2 starts from HierVLA's own stage 1 "

@@ -35,7 +35,7 @@ from lerobot_hiervla.atomic_io import atomic_write_text
 from lerobot_hiervla.study.divergence import (
     NonFiniteWatch, TrainingDiverged, divergence, logged_step, policy_args, train_log,
 )
-from lerobot_hiervla.study.ledger import Ledger, log_segments, run_logged, tail
+from lerobot_hiervla.study.ledger import Ledger, log_segments, mean_steal, run_logged, tail
 from lerobot_hiervla.study.protocol import (
     HIERVLA_STAGE1_SHARE, REPO_ID, SHARED_STAGE1, Layout, Settings, base_policy, bin_path, hiervla_stage_flags,
     subprocess_env, train_flags, training_episodes,
@@ -54,6 +54,9 @@ REPLAN_TOLERANCE = 0.10
 # ... and only from a stretch of at least this share of the segment's planned steps (a checkpoint a few steps
 # after a restart measures the start-up's slow first steps, not the pace).
 MIN_PACE_STRETCH = 0.10
+# Steal above this share is said when a segment ends (and in the report): the budget is wall-clock, so other
+# guests on the host take steps from the run, and a comparison with a run on an idle machine is not equal budget.
+STEAL_NOTICE = 0.05
 
 
 def checkpoints(out: Path) -> dict[int, Path]:
@@ -258,6 +261,10 @@ class Trainer:
             if rec["returncode"] != 0 and not (rec["stopped_at_deadline"] or rec["stopped_early"]):
                 raise RuntimeError(f"lerobot-train failed for {name} (exit {rec['returncode']}); log {log}:\n"
                                    + tail(log))
+            if (rec.get("cpu_steal") or 0) >= STEAL_NOTICE:
+                self.say(f"[train] {name}: the hypervisor gave {100 * rec['cpu_steal']:.0f} % of this machine's CPU "
+                         f"time to other guests during this {rec['wall_s']:.0f} s segment (steal): the wall-clock "
+                         "budget buys fewer steps than on an idle machine")
             return rec
 
         base = lerobot_train_command(self.s, self.L, flags, out)
@@ -490,5 +497,6 @@ def training_summary(layout: Layout, ledger: Ledger, policy: str) -> dict:
         out[n] = {"done": bool(st.get("done")), "steps": st.get("steps_reached"), "target_steps": st.get("target_steps"),
                   "wall_s": round(ledger.wall_s(n), 1), "finished_by": st.get("finished_by"),
                   "per_step_s": st.get("per_step_s"), "segments": len(ledger.records(n)),
-                  "refund_s": st.get("refund_s", 0.0)}
+                  "refund_s": st.get("refund_s", 0.0),
+                  "cpu_steal": mean_steal([r for r in ledger.records(n) if r.get("kind") in ("calibrate", "train")])}
     return out
