@@ -448,44 +448,76 @@ def test_a_run_whose_loss_goes_nan_is_stopped_and_trained_again_only_with_other_
 
 def test_a_low_level_ablation_trains_stage_2_from_hiervlas_own_stage_1(tmp_path, monkeypatch):
     """hiervla_nowp changes only the low level: its stage 2 starts from HierVLA's stage-1 checkpoint (trained once,
-    with HierVLA's flags) and gets what HierVLA's stage 2 gets; an ablation of the skill space trains its own."""
+    with HierVLA's flags) and trains exactly the steps HierVLA's finished stage 2 reached, whatever the wall clock;
+    before HierVLA's stage 2 has finished it is refused. An ablation of the skill space trains its own stages."""
     from lerobot_hiervla.study.ledger import Ledger
     from lerobot_hiervla.study.protocol import Layout, Settings
-    from lerobot_hiervla.study.train import Trainer, run_names, training_summary
+    from lerobot_hiervla.study.train import Trainer, run_names, training_order, training_summary
 
     layout = Layout(tmp_path / "wd")
     ledger = Ledger(tmp_path / "ledger.jsonl")
     calls = []
 
-    def fake_run(self, name, flags, budget_s):
+    def fake_run(self, name, flags, budget_s, steps=None):
         done = ledger.records(name)
-        calls.append((name, flags, budget_s, bool(done)))
+        calls.append((name, flags, budget_s, bool(done), steps))
         if not done:  # trains: 90 % of its budget, one checkpoint
             _checkpoint(layout.run(name) / "train", 100)
             (layout.run(name) / "train" / "checkpoints" / "last" / "pretrained_model" / "train_config.json").write_text("{}")
             ledger.add(run=name, kind="train", wall_s=0.9 * budget_s)
-        return {"done": True}
+            reached = steps if steps is not None else 1234 + len(calls)  # budget-planned: some count of its own
+            (layout.run(name) / "state.json").write_text(json.dumps({"done": True, "steps_reached": reached}))
+        return json.loads((layout.run(name) / "state.json").read_text())
 
     monkeypatch.setattr(Trainer, "run", fake_run)
     s = Settings(train_minutes=60, policy_flags={"hiervla": ["--policy.skill_stage_lr=1e-3"],
                                                  "hiervla_nowp": ["--policy.control_stage_lr=1e-4"]})
     trainer = Trainer(s, layout, ledger, say=lambda msg: None)
+    with pytest.raises(RuntimeError, match="train hiervla first"):
+        trainer.train_policy("hiervla_nowp")
+    assert calls == []  # refused before anything trained
+    assert training_order(["hiervla_nowp", "act", "hiervla"]) == ["act", "hiervla", "hiervla_nowp"]
     trainer.train_policy("hiervla")
     trainer.train_policy("hiervla_nowp")
     trainer.train_policy("hiervla_snn0")
     names = [c[0] for c in calls]
     assert names == ["hiervla/stage1", "hiervla/stage2", "hiervla/stage1", "hiervla_nowp/stage2",
                      "hiervla_snn0/stage1", "hiervla_snn0/stage2"]
-    (_, hv_flags, s1_budget, _), hv_s2, (_, again_flags, _, reused), nowp_s2, (_, snn_flags, _, _), _ = calls
+    (_, hv_flags, s1_budget, _, _), hv_s2, (_, again_flags, _, reused, _), nowp_s2, (_, snn_flags, *_), snn_s2 = calls
     assert reused and again_flags == hv_flags  # the same run with the same flags: skipped, not retrained
     assert "--policy.low_level_conditioning=skill" not in hv_flags and "--policy.control_stage_lr=1e-4" not in hv_flags
     assert "--policy.snn_loss_weight=0" in snn_flags
     checkpoint = f"--policy.skill_checkpoint={layout.run('hiervla/stage1') / 'train/checkpoints/last/pretrained_model'}"
     assert checkpoint in nowp_s2[1] and "--policy.low_level_conditioning=skill" in nowp_s2[1]
     assert "--policy.control_stage_lr=1e-4" in nowp_s2[1]
-    assert nowp_s2[2] == pytest.approx(hv_s2[2]) == pytest.approx(3600 - 0.9 * s1_budget)  # the same stage-2 budget
+    hv_steps = json.loads((layout.run("hiervla/stage2") / "state.json").read_text())["steps_reached"]
+    assert hv_s2[4] is None and snn_s2[4] is None  # HierVLA and the skill-space ablation: wall-clock budgets
+    assert nowp_s2[4] == hv_steps  # the ablation: HierVLA's stage-2 step count
     assert run_names("hiervla_nowp") == ["hiervla/stage1", "hiervla_nowp/stage2"]
     assert list(training_summary(layout, ledger, "hiervla_nowp")) == ["hiervla/stage1", "hiervla_nowp/stage2"]
+
+
+def test_a_run_given_a_step_count_trains_exactly_that_without_calibrating(tmp_path, monkeypatch):
+    """`Trainer.run(..., steps=N)` (a low-level ablation's stage 2) skips calibration and the budget plan and
+    trains N steps, even where the wall-clock budget would have bought fewer."""
+    from lerobot_hiervla.study import train as train_mod
+    from lerobot_hiervla.study.ledger import Ledger
+    from lerobot_hiervla.study.protocol import Layout, Settings
+    from lerobot_hiervla.study.train import Trainer
+
+    clock = [10_000.0]
+    monkeypatch.setattr(train_mod.time, "time", lambda: clock[0])
+    layout = Layout(tmp_path / "wd")
+    out = layout.run("hiervla_nowp/stage2") / "train"
+    kinds = []
+    fake = simulated_lerobot_train(out, clock)
+    monkeypatch.setattr(train_mod, "run_logged", lambda cmd, log, env, ledger, record, *a, **k: (
+        kinds.append(record["kind"]), fake(cmd, log, env, ledger, record, *a, **k))[1])
+    state = Trainer(Settings(), layout, Ledger(tmp_path / "ledger.jsonl"), say=lambda m: None).run(
+        "hiervla_nowp/stage2", [], 60.0, steps=400)  # 60 s would buy ~60 steps at 0.5 s/step
+    assert kinds == ["train"]  # no calibration segment
+    assert state["done"] and state["finished_by"] == "steps" and state["steps_reached"] == 400
+    assert state["target_steps"] == 400
 
 
 def test_cpu_stolen_by_other_guests_is_said_and_summarised_per_run(tmp_path, monkeypatch):

@@ -69,7 +69,7 @@ def run_study(settings: Settings, workdir, steps=DEFAULT_STEPS, results_dir=None
     from lerobot_hiervla.study.ledger import Ledger
     from lerobot_hiervla.study.probe import Prober
     from lerobot_hiervla.study.report import write_report
-    from lerobot_hiervla.study.train import Trainer
+    from lerobot_hiervla.study.train import Trainer, training_order
 
     unknown = [p for p in settings.policies if p not in KNOWN_POLICIES]
     if unknown:
@@ -99,7 +99,7 @@ def run_study(settings: Settings, workdir, steps=DEFAULT_STEPS, results_dir=None
         elif step == "train":
             make_vlm(settings, layout, say)
             trainer = Trainer(settings, layout, ledger, say)
-            out["train"] = {p: trainer.train_policy(p) for p in settings.policies}
+            out["train"] = {p: trainer.train_policy(p) for p in training_order(settings.policies)}
         elif step == "eval":
             out["eval_skipped"] = Evaluator(settings, layout, ledger, say).run_all()
         elif step == "report":

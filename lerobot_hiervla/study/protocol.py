@@ -28,7 +28,8 @@ ABLATIONS = {
     "hiervla_prefix": ["--policy.low_level_attention=prefix"],
 }
 # Ablations that change only the low level: they start stage 2 from HierVLA's own stage-1 checkpoint, so
-# the one thing that differs from HierVLA is the change itself (and their stage 2 gets HierVLA's stage-2 budget).
+# the one thing that differs from HierVLA is the change itself, and their stage 2 trains exactly as many steps as
+# HierVLA's finished stage 2 (not a wall-clock budget, which buys other step counts wherever the pace differs).
 SHARED_STAGE1 = ("hiervla_nowp", "hiervla_prefix")
 KNOWN_POLICIES = POLICIES + tuple(ABLATIONS)
 NAS_SWEEP = (1, 2, 3, 5, 10)  # Table II: executed low-level steps per chunk (chunk size 10)

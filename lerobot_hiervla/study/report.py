@@ -258,7 +258,8 @@ def markdown(res: dict, s: Settings, layout: Layout) -> str:
     for p in res["policies"]:
         if p in SHARED_STAGE1:
             lines.append(f"- {p}: changes only the low level, so its stage 2 starts from HierVLA's own stage 1 "
-                         "(hiervla/stage1, its steps and seconds counted in this row too) and gets the same budget.")
+                         "(hiervla/stage1, its steps and seconds counted in this row too) and trains as many "
+                         "stage-2 steps as HierVLA's.")
     for p, r in res["policies"].items():
         for d in r.get("diverged_runs", []):
             changed = d["changed_flags"]

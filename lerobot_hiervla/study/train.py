@@ -202,8 +202,9 @@ class Trainer:
         self.s, self.L, self.ledger, self.say = settings, layout, ledger, say
 
     # ------------------------------------------------------------------------------------------- one run
-    def run(self, name: str, flags: list[str], budget_s: float) -> dict:
-        """Train run `name` (a folder under runs/) within `budget_s` wall seconds; returns its state."""
+    def run(self, name: str, flags: list[str], budget_s: float, steps: int | None = None) -> dict:
+        """Train run `name` (a folder under runs/) within `budget_s` wall seconds, or for exactly `steps` steps
+        when given (else `--fixed-steps`, when set); returns its state."""
         run_dir = self.L.run(name)
         out, heartbeat, state_path = run_dir / "train", run_dir / "segment.json", run_dir / "state.json"
         run_dir.mkdir(parents=True, exist_ok=True)
@@ -227,7 +228,7 @@ class Trainer:
         env = subprocess_env()
         log = train_log(self.L, name)
         state.setdefault("flags", flags)
-        fixed = self.s.fixed_steps
+        fixed = steps if steps is not None else self.s.fixed_steps
         calib = 5 if self.s.quick else CALIB_STEPS
 
         def save_state():
@@ -466,13 +467,34 @@ class Trainer:
         if base_policy(policy) != "hiervla":
             return {"runs": {"train": self.run(policy, flags, budget)}}
         stage1 = run_names(policy)[0]
-        s1_flags = train_flags("hiervla", self.s, self.L) if policy in SHARED_STAGE1 else flags
+        shared = policy in SHARED_STAGE1
+        s2_steps = self._hiervla_stage2_steps(policy) if shared else None
+        s1_flags = train_flags("hiervla", self.s, self.L) if shared else flags
         s1 = self.run(stage1, [*s1_flags, *hiervla_stage_flags("skill", None, self.L)], budget * HIERVLA_STAGE1_SHARE)
         skill = last_checkpoint(self.L.run(stage1) / "train")
         # stage 1's given-back time is not stage 2's to pay: only its training time counts against the budget
         s2_budget = budget - (self.ledger.wall_s(stage1) - s1.get("refund_s", 0.0))
-        s2 = self.run(f"{policy}/stage2", [*flags, *hiervla_stage_flags("control", skill, self.L)], s2_budget)
+        s2 = self.run(f"{policy}/stage2", [*flags, *hiervla_stage_flags("control", skill, self.L)], s2_budget,
+                      steps=s2_steps)
         return {"runs": {"stage1": s1, "stage2": s2}}
+
+    def _hiervla_stage2_steps(self, policy: str) -> int:
+        """The steps HierVLA's finished stage 2 reached: a low-level ablation trains exactly as many, so the
+        change it makes is the only difference (a wall-clock budget would buy it other step counts wherever the
+        pace differs: another machine, other guests on the host, a slower low level)."""
+        path = self.L.run("hiervla/stage2") / "state.json"
+        state = json.loads(path.read_text()) if path.exists() else {}
+        if not state.get("done"):
+            raise RuntimeError(f"{policy} trains stage 2 for as many steps as HierVLA's stage 2 reached, and HierVLA's "
+                               f"stage 2 has not finished in {self.L.root}: train hiervla first (`--steps train "
+                               f"--policies hiervla {policy}` trains both, in that order)")
+        return int(state["steps_reached"])
+
+
+def training_order(policies: list[str]) -> list[str]:
+    """`policies` in the order they train: a low-level ablation after the rest, as it trains as many stage-2 steps
+    as HierVLA's finished stage 2."""
+    return sorted(policies, key=lambda p: p in SHARED_STAGE1)
 
 
 def final_run_dir(layout: Layout, policy: str) -> Path:
