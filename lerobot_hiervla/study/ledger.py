@@ -18,6 +18,7 @@ import shlex
 import signal
 import subprocess
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 from lerobot_hiervla.atomic_io import atomic_write_text
@@ -25,6 +26,7 @@ from lerobot_hiervla.atomic_io import atomic_write_text
 HEARTBEAT_S = float(os.environ.get("HIERVLA_STUDY_HEARTBEAT_S", "5"))
 _PR_SET_PDEATHSIG = 1
 PROC_STAT = Path("/proc/stat")
+TRAINING_KINDS = ("calibrate", "train")  # the segments a run's wall-clock budget is charged for
 
 
 def cpu_times(stat: Path = PROC_STAT) -> tuple[int, int] | None:
@@ -40,8 +42,9 @@ def cpu_times(stat: Path = PROC_STAT) -> tuple[int, int] | None:
     return sum(ticks), ticks[7]
 
 
-def steal_fraction(start: tuple[int, int] | None, end: tuple[int, int] | None) -> float | None:
-    """The share of CPU time stolen between two `cpu_times` readings (None without both, or no time between).
+def steal_fraction(start: Sequence[int] | None, end: Sequence[int] | None) -> float | None:
+    """The share of CPU time stolen between two `cpu_times` readings, as read or back from JSON (None without
+    both, or no time between).
 
     A wall-clock budget buys fewer steps while other guests take the cores: this says how many fewer."""
     if start is None or end is None or end[0] <= start[0]:
@@ -102,7 +105,7 @@ class Ledger:
             lines.append(json.dumps({**r, "run": new} if r.get("run") == old else r))
         atomic_write_text(self.path, "".join(x + "\n" for x in lines))
 
-    def wall_s(self, run: str, kinds=("calibrate", "train")) -> float:
+    def wall_s(self, run: str, kinds=TRAINING_KINDS) -> float:
         return sum(r["wall_s"] for r in self.records(run) if r.get("kind") in kinds)
 
     def close_open_segment(self, heartbeat: Path) -> dict | None:
@@ -118,15 +121,10 @@ class Ledger:
         record = None
         if hb:
             record = {**hb["record"], "wall_s": round(hb["last"] - hb["start"], 1), "interrupted": True,
-                      "step": hb.get("step"), "cpu_steal": steal_fraction(_ticks(hb.get("cpu_start")),
-                                                                          _ticks(hb.get("cpu_last")))}
+                      "step": hb.get("step"), "cpu_steal": steal_fraction(hb.get("cpu_start"), hb.get("cpu_last"))}
             self.add(**record)
         heartbeat.unlink()
         return record
-
-
-def _ticks(x) -> tuple[int, int] | None:  # a `cpu_times` reading back from JSON (a list)
-    return tuple(x) if x else None
 
 
 def log_segments(log: Path) -> list[str]:
