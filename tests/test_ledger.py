@@ -47,3 +47,15 @@ def test_a_segment_records_its_steal_and_a_killed_one_keeps_it_from_its_heartbea
     # A heartbeat from before steal was measured closes as it did, without a reading.
     heartbeat.write_text(json.dumps({"record": {"run": "r", "kind": "train"}, "start": 0.0, "last": 5.0}))
     assert ledger.close_open_segment(heartbeat)["cpu_steal"] is None
+
+
+def test_a_runs_budget_is_charged_for_calibration_and_training_only(tmp_path):
+    from lerobot_hiervla.study.ledger import Ledger
+
+    ledger = Ledger(tmp_path / "ledger.jsonl")
+    for kind, wall in [("calibrate", 30.0), ("train", 100.0), ("eval", 500.0), ("probe", 70.0), ("train", 20.5)]:
+        ledger.add(run="r", kind=kind, wall_s=wall)
+    ledger.add(run="other", kind="train", wall_s=1000.0)
+    assert [r["kind"] for r in ledger.budget_segments("r")] == ["calibrate", "train", "train"]  # in the order run
+    assert ledger.wall_s("r") == 150.5  # evaluation and probes of the run are not training time
+    assert ledger.budget_segments("missing") == [] and ledger.wall_s("missing") == 0

@@ -105,8 +105,12 @@ class Ledger:
             lines.append(json.dumps({**r, "run": new} if r.get("run") == old else r))
         atomic_write_text(self.path, "".join(x + "\n" for x in lines))
 
-    def wall_s(self, run: str, kinds=TRAINING_KINDS) -> float:
-        return sum(r["wall_s"] for r in self.records(run) if r.get("kind") in kinds)
+    def budget_segments(self, run: str) -> list[dict]:
+        """Run `run`'s segments that its wall-clock budget is charged for (calibration and training), in order."""
+        return [r for r in self.records(run) if r.get("kind") in TRAINING_KINDS]
+
+    def wall_s(self, run: str) -> float:
+        return sum(r["wall_s"] for r in self.budget_segments(run))
 
     def close_open_segment(self, heartbeat: Path) -> dict | None:
         """A heartbeat left by a killed study: record its time (to the last beat) and remove it.

@@ -35,7 +35,7 @@ from lerobot_hiervla.atomic_io import atomic_write_text
 from lerobot_hiervla.study.divergence import (
     NonFiniteWatch, TrainingDiverged, divergence, logged_step, policy_args, train_log,
 )
-from lerobot_hiervla.study.ledger import TRAINING_KINDS, Ledger, log_segments, mean_steal, run_logged, tail
+from lerobot_hiervla.study.ledger import Ledger, log_segments, mean_steal, run_logged, tail
 from lerobot_hiervla.study.protocol import (
     HIERVLA_STAGE1_SHARE, REPO_ID, SHARED_STAGE1, Layout, Settings, base_policy, bin_path, hiervla_stage_flags,
     subprocess_env, train_flags, training_episodes,
@@ -423,7 +423,7 @@ class Trainer:
         run; a checkpoint whose time was not recorded (the study died first) gives nothing back. A run with no
         checkpoint yet whose segment the study's end cut gets that whole segment back: the run starts again
         from zero, so none of it is in any model."""
-        records = [r for r in self.ledger.records(name) if r.get("kind") in TRAINING_KINDS]
+        records = self.ledger.budget_segments(name)
         if records and step_now == 0 and not ckpt_times:
             rec, seg = records[-1], len(records) - 1
             if rec.get("interrupted") and seg not in state.get("refunded_segments", []) and rec["wall_s"] > 0:
@@ -520,5 +520,5 @@ def training_summary(layout: Layout, ledger: Ledger, policy: str) -> dict:
                   "wall_s": round(ledger.wall_s(n), 1), "finished_by": st.get("finished_by"),
                   "per_step_s": st.get("per_step_s"), "segments": len(ledger.records(n)),
                   "refund_s": st.get("refund_s", 0.0),
-                  "cpu_steal": mean_steal([r for r in ledger.records(n) if r.get("kind") in TRAINING_KINDS])}
+                  "cpu_steal": mean_steal(ledger.budget_segments(n))}
     return out
