@@ -552,3 +552,9 @@ def test_cpu_stolen_by_other_guests_is_said_and_summarised_per_run(tmp_path, mon
                         "diffusion": {"training": {"diffusion": {"cpu_steal": None}}}}}
     notes = steal_notes(res)
     assert len(notes) == 1 and notes[0].startswith("- act:") and f"{100 * summary['cpu_steal']:.0f} %" in notes[0]
+    # An ablation that trains on from HierVLA's stage 1 lists that run as well: the run is noted once.
+    shared = {"hiervla/stage1": {"cpu_steal": 0.2}, "hiervla/stage2": {"cpu_steal": 0.0}}
+    res = {"policies": {"hiervla": {"training": shared},
+                        "hiervla_nowp": {"training": {"hiervla/stage1": shared["hiervla/stage1"],
+                                                      "hiervla_nowp/stage2": {"cpu_steal": 0.1}}}}}
+    assert [n.split(":")[0] for n in steal_notes(res)] == ["- hiervla/stage1", "- hiervla_nowp/stage2"]

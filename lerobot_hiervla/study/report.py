@@ -212,12 +212,21 @@ def probe_table(probe: dict) -> list[str]:
     return lines
 
 
+def training_runs(res: dict) -> dict[str, dict]:
+    """Each training run of the report's policies once (run name -> its summary): an ablation that shares
+    HierVLA's stage 1 lists that run too, and a note about it belongs to the run, not to every policy using it."""
+    runs = {}
+    for r in res["policies"].values():
+        for run, t in r["training"].items():
+            runs.setdefault(run, t)
+    return runs
+
+
 def steal_notes(res: dict) -> list[str]:
     """One line per training run during which other guests took a notable share of the CPU (steal)."""
     return [f"- {run}: the hypervisor gave {100 * t['cpu_steal']:.0f} % of the machine's CPU time to other guests "
             "while it trained (steal), so its wall-clock budget bought fewer steps than the same budget on an idle "
-            "machine." for r in res["policies"].values() for run, t in r["training"].items()
-            if (t.get("cpu_steal") or 0) >= STEAL_NOTICE]
+            "machine." for run, t in training_runs(res).items() if (t.get("cpu_steal") or 0) >= STEAL_NOTICE]
 
 
 def pct(x) -> str:
@@ -248,12 +257,11 @@ def markdown(res: dict, s: Settings, layout: Layout) -> str:
         lines += ["", f"Budget per policy: {60 * s.train_minutes:.0f} s. A run's first segment (a 5-40 step calibration "
                   "that ends with a checkpoint) is never cut short, so a budget below start-up + calibration is "
                   "overrun: the table shows the wall-clock actually spent."]
-        for p, r in res["policies"].items():
-            for run, t in r["training"].items():
-                if t.get("refund_s"):
-                    lines.append(f"- {run}: cuts lost {t['refund_s']:.0f} s of training that is in no model (after "
-                                 "its last checkpoint, or before its first); that time was given back and the run "
-                                 "resumed from its checkpoint or started again (the wall-clock above includes it).")
+        for run, t in training_runs(res).items():
+            if t.get("refund_s"):
+                lines.append(f"- {run}: cuts lost {t['refund_s']:.0f} s of training that is in no model (after "
+                             "its last checkpoint, or before its first); that time was given back and the run "
+                             "resumed from its checkpoint or started again (the wall-clock above includes it).")
     lines += steal_notes(res)
     for p in res["policies"]:
         if p in SHARED_STAGE1:
