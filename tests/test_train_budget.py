@@ -272,7 +272,7 @@ def test_a_plan_that_would_overrun_the_budget_is_shortened_before_its_segment_re
 
 
 def test_a_checkpoint_cut_short_by_a_kill_is_not_resumed_from(tmp_path):
-    from lerobot_hiervla.study.train import checkpoints, last_checkpoint, prune_optimizer_states
+    from lerobot_hiervla.study.run_checkpoints import checkpoints, last_checkpoint, prune_optimizer_states
 
     out = tmp_path / "train"
     for step in (2, 4):
@@ -297,7 +297,8 @@ def test_a_checkpoint_cut_short_by_a_kill_is_not_resumed_from(tmp_path):
 
 
 def test_a_short_segment_checkpoints_early_and_its_extra_checkpoints_go(tmp_path):
-    from lerobot_hiervla.study.train import checkpoints, prune_extra_checkpoints, segment_save_freq
+    from lerobot_hiervla.study.run_checkpoints import checkpoints, prune_extra_checkpoints
+    from lerobot_hiervla.study.train import segment_save_freq
 
     assert segment_save_freq(40, 1000, 200) == 200  # the next regular checkpoint (200) is early enough
     # A top-up from 189 to 243 with the run's save_freq 63 would have no checkpoint before its last step,

@@ -22,7 +22,8 @@ from lerobot_hiervla.study.ledger import Ledger, run_logged, tail
 from lerobot_hiervla.study.protocol import (
     EVAL_OVERRIDES, NAS_SWEEP, Layout, Settings, base_policy, bin_path, subprocess_env,
 )
-from lerobot_hiervla.study.train import checkpoints, final_run_dir, last_checkpoint
+from lerobot_hiervla.study.run_checkpoints import checkpoints, last_checkpoint
+from lerobot_hiervla.study.train import final_run_dir
 
 STATS_FILE = "policy_stats.json"
 

@@ -37,7 +37,8 @@ from lerobot_hiervla.study.ledger import Ledger, log_segments, run_logged, tail
 from lerobot_hiervla.study.protocol import (EVAL_OVERRIDES, REPO_ID, Layout, Settings, base_policy, bin_path,
                                             subprocess_env, train_flags, training_episodes)
 from lerobot_hiervla.study.replay import replay_actions
-from lerobot_hiervla.study.train import checkpoints, last_checkpoint, lerobot_train_command
+from lerobot_hiervla.study.run_checkpoints import checkpoints, last_checkpoint
+from lerobot_hiervla.study.train import lerobot_train_command
 
 # The config fields that set a policy's learning rate (ACT's backbone has its own, set to the same value).
 LR_FIELDS = {"smolvla": ("optimizer_lr",), "act": ("optimizer_lr", "optimizer_lr_backbone"),

@@ -40,6 +40,9 @@ from lerobot_hiervla.study.protocol import (
     HIERVLA_STAGE1_SHARE, REPO_ID, SHARED_STAGE1, Layout, Settings, base_policy, bin_path, hiervla_stage_flags,
     subprocess_env, train_flags, training_episodes,
 )
+from lerobot_hiervla.study.run_checkpoints import (
+    checkpoints, last_checkpoint, prune_extra_checkpoints, prune_optimizer_states,
+)
 
 CALIB_STEPS = 40  # 5 with --quick
 CALIB_WARMUP = 15  # calibration steps left out of the step time (first batches, allocator, caches warming up)
@@ -59,38 +62,6 @@ MIN_PACE_STRETCH = 0.10
 STEAL_NOTICE = 0.05
 
 
-def checkpoints(out: Path) -> dict[int, Path]:
-    """{step: pretrained_model folder} of the complete checkpoints of a lerobot-train output dir.
-
-    lerobot-train moves `checkpoints/last` only after a checkpoint is fully written, so a folder newer
-    than its target may be a save cut short by a kill: only steps up to `last` count.
-    """
-    last = out / "checkpoints" / "last"
-    if not last.is_symlink() and not last.is_dir():
-        return {}
-    newest = _step(last.resolve())
-    found = {}
-    for d in (out / "checkpoints").glob("[0-9]*"):
-        step = _step(d)
-        if step is not None and newest is not None and step <= newest and (d / "pretrained_model").is_dir():
-            found[step] = d / "pretrained_model"
-    return dict(sorted(found.items()))
-
-
-def _step(d: Path) -> int | None:
-    state = d / "training_state" / "training_step.json"
-    return json.loads(state.read_text())["step"] if state.is_file() else None
-
-
-def prune_optimizer_states(out: Path) -> None:
-    """Delete the optimizer state of every complete checkpoint but the newest (resuming needs only that one;
-    Diffusion Policy's is 2.2 GB per checkpoint). Intermediate checkpoints keep their weights for the curve."""
-    done = checkpoints(out)
-    for step, model in done.items():
-        if step < max(done):
-            (model.parent / "training_state" / "optimizer_state.safetensors").unlink(missing_ok=True)
-
-
 def segment_save_freq(step_now: int, target: int, save_freq: int) -> int:
     """`--save_freq` for a segment resuming at `step_now` towards `target`: the run's own, unless its next
     checkpoint would come after the segment's first half (a short top-up after a cut or a correction); then
@@ -105,23 +76,6 @@ def segment_save_freq(step_now: int, target: int, save_freq: int) -> int:
         if freq - step_now % freq >= span / 4:
             return freq
     return math.ceil(span / 3)
-
-
-def prune_extra_checkpoints(out: Path, state: dict) -> None:
-    """Delete the checkpoints a short segment saved only to be measured at (`state["extra_checkpoints"]`)
-    once a newer checkpoint is complete: the learning curve evaluates the run's regular checkpoints."""
-    done = checkpoints(out)
-    newest = max(done, default=0)
-    for step in [s for s in state.get("extra_checkpoints", []) if s < newest]:
-        if step in done:
-            shutil.rmtree(done[step].parent)
-        state["extra_checkpoints"].remove(step)
-
-
-def last_checkpoint(out: Path) -> Path | None:
-    """`checkpoints/last/pretrained_model` once a checkpoint is complete."""
-    last = out / "checkpoints" / "last" / "pretrained_model"
-    return last if checkpoints(out) and (last / "train_config.json").is_file() else None
 
 
 def last_segment(log: Path) -> str:
