@@ -361,3 +361,36 @@ def test_the_learning_curve_draws_only_checkpoints_evaluated_on_every_task_and_n
     points, missing = curve(layout, "smolvla", [0, 1], final)
     assert [(p["step"], p["success_rate"], p["episodes"]) for p in points] == [(40, 0.25, 4), (400, 1.0, 4)]
     assert [p["train_wall_s"] for p in points] == [100.0, 900.0] and missing == [200]
+
+
+def test_the_learning_curve_is_evaluated_coarse_to_fine_so_a_cut_study_has_points_across_the_run(tmp_path,
+                                                                                                  monkeypatch):
+    from lerobot_hiervla.study.evaluate import Evaluator, coarse_to_fine
+    from lerobot_hiervla.study.ledger import Ledger
+    from lerobot_hiervla.study.protocol import Layout, Settings
+
+    # a stage 2 like a real one: calibration (40) and correction (1375) checkpoints besides the regular ones
+    steps = [40, 1375, 1554, 3108, 4662, 6216, 7767]
+    assert coarse_to_fine(steps[:-1], 7767) == [3108, 1554, 4662, 6216, 1375, 40]
+    assert coarse_to_fine([], 100) == [] and coarse_to_fine([50], 100) == [50]
+
+    layout = Layout(tmp_path / "wd")
+    out = layout.run("hiervla") / "stage2" / "train"
+    for step in steps:
+        ck = out / "checkpoints" / f"{step:06d}"
+        (ck / "pretrained_model").mkdir(parents=True)
+        (ck / "pretrained_model" / "train_config.json").write_text("{}")
+        (ck / "training_state").mkdir()
+        (ck / "training_state" / "training_step.json").write_text(json.dumps({"step": step}))
+    (out / "checkpoints" / "last").symlink_to(out / "checkpoints" / "007767")
+    (out.parent / "state.json").write_text(json.dumps({"done": True, "steps_reached": 7767}))
+    evaluated = []
+    monkeypatch.setattr(Evaluator, "one", lambda self, variant, policy, ckpt, task, extra=(): evaluated.append(
+        (variant, task, ckpt.parent.name)))
+    s = Settings(policies=["hiervla"], task_ids=[0, 1], nas_sweep=False, curve=True)
+    Evaluator(s, layout, Ledger(layout.root / "ledger.jsonl")).run_all()
+    assert evaluated[:2] == [("hiervla", 0, "last"), ("hiervla", 1, "last")]  # the final checkpoint
+    order = [v for v, t, _ in evaluated[2::2]]
+    assert order == [f"hiervla@step{k}" for k in (3108, 1554, 4662, 6216, 1375, 40)]
+    assert all(ck == f"{int(v.split('@step')[1]):06d}" for v, _, ck in evaluated[2:])  # each its own checkpoint
+    assert [t for _, t, _ in evaluated[2:]] == [0, 1] * 6

@@ -7,7 +7,9 @@ has `eval_info.json` and is skipped on rerun; an unfinished folder is removed an
 Variants: `<policy>` (its final checkpoint), `<hiervla>@nas<k>` (Table II: the final HierVLA checkpoint
 at `--policy.n_action_steps=k`; k=1 is the plain evaluation), `hiervla@prefetch<K>` (the final HierVLA with
 `--policy.skill_prefetch_steps=K`), `<policy>@step<N>` (an intermediate
-checkpoint, for the learning curve of HierVLA and the best peer).
+checkpoint, for the learning curve of HierVLA and the best peer). The intermediate checkpoints are evaluated
+coarse to fine (`coarse_to_fine`), so a study stopped part-way through its curve has points spread over the
+whole run rather than only its first steps.
 """
 
 from __future__ import annotations
@@ -45,6 +47,18 @@ def curve_policies(layout: Layout, policies: list[str], task_ids) -> list[str]:
     peers = [p for p in policies if base_policy(p) != "hiervla"]
     best = max(peers, key=lambda p: variant_success(layout, p, task_ids)[0], default=None)
     return [p for p in policies if p == "hiervla"] + ([best] if best else [])
+
+
+def coarse_to_fine(steps: list[int], final: int) -> list[int]:
+    """Intermediate checkpoint steps in evaluation order: each next one is the farthest (in steps) from the
+    start, the final checkpoint and those already chosen (ties: the earlier step)."""
+    chosen, left, order = [0, final], sorted(steps), []
+    while left:
+        nxt = max(left, key=lambda s: (min(abs(s - c) for c in chosen), -s))
+        order.append(nxt)
+        chosen.append(nxt)
+        left.remove(nxt)
+    return order
 
 
 def variant_success(layout: Layout, variant: str, task_ids) -> tuple[int, int, int]:
@@ -137,8 +151,11 @@ class Evaluator:
                          for t in self.s.task_ids]
         self.run_jobs(jobs)
         if self.s.curve:  # the best peer is known once the final evaluations are in
-            jobs = [(f"{p}@step{step}", p, ck, t) for p in curve_policies(self.L, list(ready), self.s.task_ids)
-                    for step, ck in list(checkpoints(final_run_dir(self.L, p)).items())[:-1]  # last = final
-                    for t in self.s.task_ids]
+            jobs = []
+            for p in curve_policies(self.L, list(ready), self.s.task_ids):
+                found = checkpoints(final_run_dir(self.L, p))
+                *inner, final = found  # steps, ascending; the last is the final checkpoint, evaluated above
+                jobs += [(f"{p}@step{step}", p, found[step], t) for step in coarse_to_fine(inner, final)
+                         for t in self.s.task_ids]
             self.run_jobs(jobs)
         return skipped
