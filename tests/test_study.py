@@ -337,6 +337,7 @@ def test_the_contact_sheet_takes_its_failure_from_the_sweep_when_the_plain_evalu
 
 
 def test_the_learning_curve_draws_only_checkpoints_evaluated_on_every_task_and_names_the_rest(tmp_path):
+    from lerobot_hiervla.study.ledger import Ledger
     from lerobot_hiervla.study.report import curve, variant_results
     from lerobot_hiervla.study.protocol import Layout
 
@@ -358,7 +359,7 @@ def test_the_learning_curve_draws_only_checkpoints_evaluated_on_every_task_and_n
         evaluated("smolvla@step40", t, [False, t == 1])
     evaluated("smolvla@step200", 0, [True, True])  # task 1 of step 200 not evaluated yet
     final = variant_results(layout, "smolvla", [0, 1])
-    points, missing = curve(layout, "smolvla", [0, 1], final)
+    points, missing = curve(layout, Ledger(layout.ledger), "smolvla", [0, 1], final)
     assert [(p["step"], p["success_rate"], p["episodes"]) for p in points] == [(40, 0.25, 4), (400, 1.0, 4)]
     assert [p["train_wall_s"] for p in points] == [100.0, 900.0] and missing == [200]
 
@@ -394,3 +395,42 @@ def test_the_learning_curve_is_evaluated_coarse_to_fine_so_a_cut_study_has_point
     assert order == [f"hiervla@step{k}" for k in (3108, 1554, 4662, 6216, 1375, 40)]
     assert all(ck == f"{int(v.split('@step')[1]):06d}" for v, _, ck in evaluated[2:])  # each its own checkpoint
     assert [t for _, t, _ in evaluated[2:]] == [0, 1] * 6
+
+
+def test_the_learning_curve_counts_only_the_training_each_checkpoint_holds(tmp_path):
+    """Time that cuts lost (given back to the budget) is in no model: a stage 2 that started again after a cut
+    before its first checkpoint, and a stage 1 whose deadline cut a tail after a checkpoint, must not push the
+    curve's points to the right."""
+    from lerobot_hiervla.study.ledger import Ledger
+    from lerobot_hiervla.study.protocol import Layout
+    from lerobot_hiervla.study.report import curve, refunds, variant_results
+
+    layout = Layout(tmp_path / "wd")
+    layout.root.mkdir(parents=True)
+    segments = {  # (kind, wall s) per segment, in order; budget seconds accumulate over them
+        "hiervla/stage1": [("calibrate", 100.0), ("train", 900.0), ("train", 50.0)],
+        "hiervla/stage2": [("train", 3000.0), ("calibrate", 200.0), ("train", 1800.0)],
+    }
+    layout.ledger.write_text("".join(json.dumps({"run": r, "kind": k, "wall_s": w}) + "\n"
+                                     for r, segs in segments.items() for k, w in segs))
+    states = {  # stage 1: its deadline cut segment 1 120 s after the step-800 checkpoint (at 880 s), given back;
+        # stage 2: the study's end cut segment 0 before any checkpoint (3000 s, given back), then it began again
+        "hiervla/stage1": {"steps_reached": 900, "refund_s": 120.0, "refunded_segments": [1],
+                           "checkpoint_times": {"40": 100.0, "800": 880.0, "900": 1049.0}},
+        "hiervla/stage2": {"steps_reached": 2000, "refund_s": 3000.0, "refunded_segments": [0],
+                           "checkpoint_times": {"40": 3200.0, "1000": 4100.0, "2000": 5000.0}},
+    }
+    for r, st in states.items():
+        layout.run(r).mkdir(parents=True)
+        (layout.run(r) / "state.json").write_text(json.dumps(st))
+    ledger = Ledger(layout.ledger)
+    assert refunds(ledger, "hiervla/stage1", states["hiervla/stage1"]) == [(1000.0, 120.0)]
+    assert refunds(ledger, "hiervla/stage2", states["hiervla/stage2"]) == [(3000.0, 3000.0)]
+    for step in ("hiervla@step1000", "hiervla"):
+        d = layout.eval_dir(step, 0)
+        d.mkdir(parents=True)
+        (d / "eval_info.json").write_text(json.dumps({"per_task": [{"metrics": {"successes": [True]}}]}))
+    points, missing = curve(layout, ledger, "hiervla", [0], variant_results(layout, "hiervla", [0]))
+    # stage 1 holds 1049 - 120 = 929 s; stage 2's checkpoints 1100 s and 2000 s after it began again
+    assert [(p["step"], p["train_wall_s"]) for p in points] == [(1000, 929.0 + 1100.0), (2000, 929.0 + 2000.0)]
+    assert missing == [40]

@@ -79,25 +79,51 @@ def variant_results(layout: Layout, variant: str, task_ids) -> dict:
             "tasks_evaluated": len(per_task), "vlm_calls_per_episode": round(sum(vlm) / len(vlm), 2) if vlm else None}
 
 
-def curve(layout: Layout, policy: str, task_ids, final: dict) -> tuple[list[dict], list[int]]:
-    """(points, missing): (training wall s, steps, success) per checkpoint evaluated on every task (HierVLA's
-    time includes stage 1), and the steps of the intermediate checkpoints that are not, so a curve that is
-    still being evaluated is never drawn from some of the tasks."""
+def refunds(ledger: Ledger, run: str, state: dict) -> list[tuple[float, float]]:
+    """(budget seconds when it was given, seconds) of each stretch of `run` given back: a segment cut before the
+    run's first checkpoint (all of it) or after its last (the tail since that checkpoint), given once that
+    segment had ended. Rebuilt from the ledger and the checkpoint times as the trainer measured them."""
+    given, times, wall = [], sorted(float(t) for t in state.get("checkpoint_times", {}).values()), 0.0
+    for i, rec in enumerate(ledger.budget_segments(run)):
+        wall += rec["wall_s"]
+        if i in state.get("refunded_segments", []):
+            before = [t for t in times if t <= wall]
+            given.append((wall, min(wall - before[-1], rec["wall_s"]) if before else rec["wall_s"]))
+    return given
+
+
+def model_time(t: float, given: list[tuple[float, float]]) -> float:
+    """Budget seconds `t` less the time given back before it: the training that the checkpoint saved at `t`
+    holds. A cut's lost training is in no model, so a learning curve must not count it."""
+    return t - sum(s for at, s in given if at < t)
+
+
+def curve(layout: Layout, ledger: Ledger, policy: str, task_ids, final: dict) -> tuple[list[dict], list[int]]:
+    """(points, missing): (training s, steps, success) per checkpoint evaluated on every task, and the steps of
+    the intermediate checkpoints that are not, so a curve that is still being evaluated is never drawn from
+    some of the tasks. Training s is the time in the checkpoint's model: HierVLA's includes its stage 1 up to
+    the final stage-1 checkpoint, and neither counts training that cuts lost (given back, see `refunds`)."""
     runs = run_names(policy)
-    offset = sum(json.loads((layout.run(r) / "state.json").read_text()).get("wall_s", 0)
-                 for r in runs[:-1] if (layout.run(r) / "state.json").exists())
+    offset = 0.0
+    for r in runs[:-1]:
+        sp = layout.run(r) / "state.json"
+        st = json.loads(sp.read_text()) if sp.exists() else {}
+        times = [float(t) for t in st.get("checkpoint_times", {}).values()]
+        offset += model_time(max(times), refunds(ledger, r, st)) if times else st.get("wall_s", 0) - st.get(
+            "refund_s", 0)
     state_p = layout.run(runs[-1]) / "state.json"
     if not state_p.exists():
         return [], []
     state = json.loads(state_p.read_text())
+    given = refunds(ledger, runs[-1], state)
     points, missing = [], []
     kept = state.get("checkpoints", state.get("checkpoint_times", {}))  # a deleted checkpoint is never evaluated
     for step, t in sorted(state.get("checkpoint_times", {}).items(), key=lambda kv: int(kv[0])):
         is_last = int(step) == state.get("steps_reached")
         r = final if is_last else variant_results(layout, f"{policy}@step{int(step)}", task_ids)
         if r.get("episodes") and r["tasks_evaluated"] == len(task_ids):
-            points.append({"step": int(step), "train_wall_s": round(offset + t, 1), "success_rate": r["success_rate"],
-                           "episodes": r["episodes"]})
+            points.append({"step": int(step), "train_wall_s": round(offset + model_time(t, given), 1),
+                           "success_rate": r["success_rate"], "episodes": r["episodes"]})
         elif not is_last and step in kept:
             missing.append(int(step))
     return points, missing
@@ -136,7 +162,7 @@ def collect(s: Settings, layout: Layout, ledger: Ledger) -> dict:
                                   f"(the policy's telemetry recorded fewer) on tasks {short}")
         if base_policy(p) == "hiervla" and ev["episodes"] and ev["vlm_calls_per_episode"] is None:
             res["not_run"].append(f"{p}: VLM calls per episode not recorded (the policy wrote no {STATS_FILE})")
-        pts, missing = curve(layout, p, s.task_ids, ev)
+        pts, missing = curve(layout, ledger, p, s.task_ids, ev)
         if len(pts) > 1:
             res["learning_curves"][p] = pts
         if missing and p in with_curve:
@@ -296,6 +322,10 @@ def markdown(res: dict, s: Settings, layout: Layout) -> str:
                        ("contact_sheet", "HierVLA: a successful (top) and a failed (bottom) episode")):
         if key in figs:
             lines += ["", f"## {title}", "", f"![{title}]({figs[key]})"]
+            if key == "curve":
+                lines += ["", "Each point is a checkpoint at the training wall-clock its model holds: HierVLA's "
+                              "includes its stage 1, and training that a cut lost (given back to the budget) is not "
+                              "counted."]
     lines += ["", "## Changes from each policy's defaults", ""]
     for p, changes in res["changes_from_defaults"].items():
         for c in changes:

@@ -291,7 +291,9 @@ class Trainer:
                      wall_s=round(self.ledger.wall_s(name), 1), budget_s=round(budget_s, 1),
                      checkpoints={str(k): str(v) for k, v in ckpts.items()}, checkpoint_times=ckpt_times)
         save_state()
-        self.say(f"[train] {name}: finished by {reason}: {state['steps_reached']} steps in {state['wall_s']:.0f}s")
+        given = state.get("refund_s", 0.0)
+        self.say(f"[train] {name}: finished by {reason}: {state['steps_reached']} steps in {state['wall_s']:.0f}s"
+                 + (f" ({given:.0f}s of it given back: training that cuts lost, in no model)" if given else ""))
         return state
 
     def _diverged_message(self, name: str, diverged: dict) -> str:
