@@ -553,6 +553,16 @@ def test_cpu_stolen_by_other_guests_is_said_and_summarised_per_run(tmp_path, mon
                         "diffusion": {"training": {"diffusion": {"cpu_steal": None}}}}}
     notes = steal_notes(res)
     assert len(notes) == 1 and notes[0].startswith("- act:") and f"{100 * summary['cpu_steal']:.0f} %" in notes[0]
+    assert summary["budgeted"] and "bought fewer steps" in notes[0]
+    # A fixed-step run (never calibrated) loses only time to steal, not steps: the note says so.
+    monkeypatch.setattr(train_mod, "run_logged", simulated_lerobot_train(
+        layout.run("act_fixed") / "train", clock, steal=lambda record: 0.3))
+    fixed = Trainer(Settings(), layout, ledger, say=said.append).run("act_fixed", [], 600.0, steps=12)
+    assert fixed["done"] and fixed["steps_reached"] == 12
+    fixed_summary = training_summary(layout, ledger, "act_fixed")["act_fixed"]
+    assert not fixed_summary["budgeted"] and fixed_summary["cpu_steal"] == pytest.approx(0.3, abs=1e-3)
+    note, = steal_notes({"policies": {"act": {"training": {"act_fixed": fixed_summary}}}})
+    assert "step count was fixed" in note and "bought fewer steps" not in note
     # An ablation that trains on from HierVLA's stage 1 lists that run as well: the run is noted once.
     shared = {"hiervla/stage1": {"cpu_steal": 0.2}, "hiervla/stage2": {"cpu_steal": 0.0}}
     res = {"policies": {"hiervla": {"training": shared},

@@ -251,8 +251,11 @@ def training_runs(res: dict) -> dict[str, dict]:
 def steal_notes(res: dict) -> list[str]:
     """One line per training run during which other guests took a notable share of the CPU (steal)."""
     return [f"- {run}: the hypervisor gave {100 * t['cpu_steal']:.0f} % of the machine's CPU time to other guests "
-            "while it trained (steal), so its wall-clock budget bought fewer steps than the same budget on an idle "
-            "machine." for run, t in training_runs(res).items() if (t.get("cpu_steal") or 0) >= STEAL_NOTICE]
+            "while it trained (steal), " + ("so its wall-clock budget bought fewer steps than the same budget on an "
+                                            "idle machine." if t.get("budgeted", True) else
+                                            "which made it take longer; its step count was fixed, so its model is "
+                                            "what an idle machine would have trained.")
+            for run, t in training_runs(res).items() if (t.get("cpu_steal") or 0) >= STEAL_NOTICE]
 
 
 def pct(x) -> str:

@@ -476,5 +476,7 @@ def training_summary(layout: Layout, ledger: Ledger, policy: str) -> dict:
                   "wall_s": round(ledger.wall_s(n), 1), "finished_by": st.get("finished_by"),
                   "per_step_s": st.get("per_step_s"), "segments": len(ledger.records(n)),
                   "refund_s": st.get("refund_s", 0.0),
+                  # a wall-clock budgeted run calibrates its step time first; a fixed-step run never does
+                  "budgeted": st.get("per_step_s") is not None,
                   "cpu_steal": mean_steal(ledger.budget_segments(n))}
     return out
