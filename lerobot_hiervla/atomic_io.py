@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 import threading
 from collections.abc import Callable
 from pathlib import Path
@@ -26,3 +27,18 @@ def atomic_write(path: str | Path, write: Callable[[Path], None]) -> None:
 
 def atomic_write_text(path: str | Path, text: str) -> None:
     atomic_write(path, lambda tmp: tmp.write_text(text))
+
+
+def atomic_save_folder(folder: str | Path, save: Callable[[Path], None]) -> None:
+    """`save(scratch)` fills a scratch sibling of `folder`, whose files then move in one by one (each move atomic),
+    weights first and JSON (configs) last: a save cut short leaves no truncated file, and a folder missing its
+    config is never taken for a complete one."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    scratch = folder.parent / f".{folder.name}.{os.getpid()}.partial"
+    shutil.rmtree(scratch, ignore_errors=True)
+    scratch.mkdir()
+    save(scratch)
+    for f in sorted(scratch.iterdir(), key=lambda f: f.suffix == ".json"):
+        os.replace(f, folder / f.name)
+    scratch.rmdir()

@@ -125,6 +125,13 @@ class HierVLAConfig(PreTrainedConfig):
     use_skill_cache: bool = True
     skill_cache_dir: str | None = None  # None = ~/.cache/lerobot_hiervla/skill_cache
     skill_cache_batch_size: int = 16
+    # Stage 2: > 0 keeps an exponential moving average of the waypoint decoder and low level (decay per
+    # optimizer step: 0.999 averages over the last ~1000 steps), acts with it and saves it with every
+    # checkpoint. 0 = off: act with the last weights.
+    ema_decay: float = 0.0
+    # With ema_decay > 0, act with the average (True) or with the live weights (False): one checkpoint holds
+    # both, so `lerobot-eval --policy.act_with_ema=false` evaluates the live weights of the same run.
+    act_with_ema: bool = True
 
     # ---------------------------------------------------------------- inference fast paths
     inference_dtype: str = "float32"  # "bfloat16" runs the VLM in bf16 at inference (CPU AMX / GPU)
@@ -272,6 +279,12 @@ class HierVLAConfig(PreTrainedConfig):
         )
         need(self.eef_pose_dims >= 1, f"eef_pose_dims={self.eef_pose_dims} must be >= 1.")
         need(self.skill_cache_batch_size >= 1, "skill_cache_batch_size must be >= 1.")
+        need(0.0 <= self.ema_decay < 1.0, f"ema_decay={self.ema_decay} must be in [0, 1) (0 = no weight average).")
+        need(
+            self.ema_decay == 0.0 or self.stage == "control",
+            f"ema_decay={self.ema_decay} averages the weights stage 2 trains; with stage={self.stage!r} pass "
+            "--policy.ema_decay=0 (or train the low level with --policy.stage=control).",
+        )
         need(
             0 <= self.skill_prefetch_steps < self.skill_horizon,
             f"skill_prefetch_steps={self.skill_prefetch_steps} must be in 0..skill_horizon-1="

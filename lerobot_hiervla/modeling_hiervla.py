@@ -36,7 +36,9 @@ from torch import Tensor
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS, OBS_STATE
 
+from .atomic_io import atomic_save_folder
 from .configuration_hiervla import HierVLAConfig
+from .ema import WeightAverage
 from .future_states import StateTable
 from .high_level import HighLevel
 from .losses import (
@@ -94,6 +96,9 @@ class HierVLAPolicy(PreTrainedPolicy):
             self.high_level.freeze_all()
             if dataset_meta is not None and config.skill_from_cache:
                 stop_decoding_side_camera(dataset_meta, config.side_camera_key)
+        # Built after stage 1's decoder is loaded, so the average starts from it (a checkpoint overwrites both).
+        self.weight_average = (WeightAverage({"waypoint_decoder": self.waypoint_decoder, "low_level": self.low_level},
+                                             config.ema_decay) if config.ema_decay > 0 else None)
         self._compiled_denoiser = None
         self.telemetry = EpisodeTelemetry()
         self._episodes: dict[int, EpisodeState] = {}  # thread id -> that thread's episode
@@ -101,7 +106,7 @@ class HierVLAPolicy(PreTrainedPolicy):
         self.reset_counters()
         if self.telemetry.path:  # write episodes still running at exit too (lerobot-eval resets only
             # before an episode, so its last one ends here); the hook holds these two, not the policy
-            atexit.register(_flush_episodes, self.telemetry, self._episodes)
+            atexit.register(self.telemetry.record_all, self._episodes)
 
     def __getstate__(self):  # a lock cannot be copied; a copy gets its own
         return {k: v for k, v in self.__dict__.items() if k != "_counter_lock"}
@@ -128,22 +133,10 @@ class HierVLAPolicy(PreTrainedPolicy):
         )
 
     def _save_pretrained(self, save_directory, state_dict=None) -> None:
-        """LeRobot's save, written to a scratch folder first and moved in file by file (each move atomic):
-        a save cut short leaves no truncated weights or config, and a strict load of a folder missing
-        either fails instead of loading."""
-        import os
-        import shutil
-        from pathlib import Path
-
-        save_directory = Path(save_directory)
-        save_directory.mkdir(parents=True, exist_ok=True)
-        scratch = save_directory.parent / f".{save_directory.name}.{os.getpid()}.partial"
-        shutil.rmtree(scratch, ignore_errors=True)
-        scratch.mkdir()
-        super()._save_pretrained(scratch, state_dict=state_dict)
-        for f in sorted(scratch.iterdir(), key=lambda f: f.suffix == ".json"):  # weights first, config last
-            os.replace(f, save_directory / f.name)
-        scratch.rmdir()
+        """LeRobot's save, made atomic per file: a save cut short leaves no truncated weights or config, and a
+        strict load of a folder missing either fails instead of loading."""
+        atomic_save_folder(save_directory, lambda scratch: super(HierVLAPolicy, self)._save_pretrained(
+            scratch, state_dict=state_dict))
 
     def generate_model_card(self, *args, **kwargs):
         """LeRobot's card plus what a user of this policy needs: install, both stages, LIBERO eval."""
@@ -154,8 +147,20 @@ class HierVLAPolicy(PreTrainedPolicy):
         return card
 
     def get_optim_params(self):
-        # Frozen parts (VLM towers; the whole high level in stage 2) never reach the optimizer.
+        # Frozen parts (VLM towers; the whole high level in stage 2; the weight average) never reach the optimizer.
         return [p for p in self.parameters() if p.requires_grad]
+
+    def update(self) -> None:
+        """After each optimizer step (lerobot-train calls it): move the weight average, if there is one."""
+        if self.weight_average is not None and self.training:
+            self.weight_average.update()
+
+    def acting_modules(self):
+        """(waypoint decoder, low level) that select_action runs: the weight average's when there is one and
+        config.act_with_ema, else the trained modules themselves."""
+        if self.weight_average is not None and self.config.act_with_ema:
+            return self.weight_average["waypoint_decoder"], self.weight_average["low_level"]
+        return self.waypoint_decoder, self.low_level
 
     def reset(self):
         """Start a new episode (of the calling thread): forget its skill, step counter, queue and history;
@@ -398,7 +403,7 @@ class HierVLAPolicy(PreTrainedPolicy):
 
     def _denoiser(self):
         if self.config.compile_low_level and self._compiled_denoiser is None:
-            denoiser = self.low_level.denoiser
+            denoiser = self.acting_modules()[1].denoiser
             step = denoiser.forward_cached if denoiser.attention == "prefix" else denoiser  # what each Euler step runs
             self._compiled_denoiser = torch.compile(step, mode=self.config.compile_mode)
         return self._compiled_denoiser  # None: the low level runs its own denoiser
@@ -409,16 +414,17 @@ class HierVLAPolicy(PreTrainedPolicy):
         history = torch.stack(list(episode.history), dim=1)  # (B, h, F) state features, oldest first
         state = history[:, -1]  # (B, F): the current step's
         k_t = torch.full((state.shape[0],), k, dtype=torch.long, device=state.device)
-        waypoints = (self.waypoint_decoder(episode.z, history, k_t, self.config.waypoint_query_times)
-                     if self.low_level.uses_waypoints else None)  # the skill-conditioned ablation never reads them
-        cond = self.low_level.condition(batch[self.config.wrist_camera_key], state, k_t, waypoints, z=episode.z)
+        decoder, low_level = self.acting_modules()
+        waypoints = (decoder(episode.z, history, k_t, self.config.waypoint_query_times)
+                     if low_level.uses_waypoints else None)  # the skill-conditioned ablation never reads them
+        cond = low_level.condition(batch[self.config.wrist_camera_key], state, k_t, waypoints, z=episode.z)
         if episode.noise is None:  # seeded by the run's seed and the episode's first state: the same
             # actions whether tasks run one after another or in parallel threads
             seed = (torch.initial_seed() * 1_000_003 + zlib.crc32(history[:, 0].cpu().numpy().tobytes())) % 2**63
             episode.noise = torch.Generator(device=state.device).manual_seed(seed)
         noise = torch.randn((state.shape[0], self.config.chunk_size, self.config.action_dim), device=state.device,
                             dtype=cond.dtype, generator=episode.noise)
-        chunk = self.low_level.sample(cond, noise=noise, denoiser=self._denoiser())
+        chunk = low_level.sample(cond, noise=noise, denoiser=self._denoiser())
         self._count("low_level_calls")
         return chunk
 
@@ -480,7 +486,6 @@ class HierVLAPolicy(PreTrainedPolicy):
         return action
 
 
-
 def _record_event(device: torch.device):
     """A CUDA event recorded on the calling thread's current stream (None on a CPU)."""
     if device.type != "cuda":
@@ -488,9 +493,3 @@ def _record_event(device: torch.device):
     event = torch.cuda.Event()
     event.record(torch.cuda.current_stream(device))
     return event
-
-
-def _flush_episodes(telemetry: EpisodeTelemetry, episodes: dict) -> None:
-    for state in list(episodes.values()):
-        telemetry.record(state)
-    episodes.clear()

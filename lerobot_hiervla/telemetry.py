@@ -73,6 +73,12 @@ class EpisodeTelemetry:
             if self.path:
                 atomic_write_text(self.path, json.dumps({"episodes": self.episodes}, indent=1))
 
+    def record_all(self, episodes: dict) -> None:
+        """Record every episode still in `episodes` (thread id -> state), and empty it."""
+        for state in list(episodes.values()):
+            self.record(state)
+        episodes.clear()
+
     def __getstate__(self):  # a lock cannot be copied; a copy gets its own
         return {k: v for k, v in self.__dict__.items() if k != "_lock"}
 

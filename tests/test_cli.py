@@ -142,7 +142,9 @@ def test_resume_of_each_stage_continues_step_optimizer_and_cache(tiny_vlm, tiny_
     cache = tmp_path / "cache"
     s1 = None
     for stage in ("skill", "control"):
-        extra = [f"--policy.skill_cache_dir={cache}"] + ([f"--policy.skill_checkpoint={s1}"] if s1 else [])
+        # Stage 2 with a weight average: lerobot-train moves it every step, and a resume continues it.
+        extra = [f"--policy.skill_cache_dir={cache}"] + (
+            [f"--policy.skill_checkpoint={s1}", "--policy.ema_decay=0.9"] if s1 else [])
         common = [BIN / "lerobot-train", "--policy.type=hiervla", f"--policy.stage={stage}",
                   f"--policy.vlm_model_name={tiny_vlm}", *TINY_FLAGS, *extra, f"--dataset.repo_id={tiny_dataset.repo_id}",
                   f"--dataset.root={tiny_dataset.root}", "--batch_size=8", "--log_freq=1", "--save_freq=3",
@@ -160,4 +162,9 @@ def test_resume_of_each_stage_continues_step_optimizer_and_cache(tiny_vlm, tiny_
         assert abs(mean_a - mean_b) < 0.3 * mean_a, (a, b)
         if stage == "control":
             assert "skill cache: reusing" in resumed and len(list(cache.glob("*.safetensors"))) == 1
+            from safetensors.torch import load_file
+
+            for run_dir in (half, tmp_path / stage / "straight"):
+                weights = load_file(str(run_dir / "checkpoints" / "last" / "pretrained_model" / "model.safetensors"))
+                assert int(weights["weight_average.updates"]) == 6, run_dir
         s1 = tmp_path / stage / "straight" / "checkpoints" / "last" / "pretrained_model"

@@ -26,11 +26,13 @@ ABLATIONS = {
     "hiervla_nowp": ["--policy.low_level_conditioning=skill"],
     # The low level whose conditioning is computed once per call: does the faster design cost success?
     "hiervla_prefix": ["--policy.low_level_attention=prefix"],
+    # Stage 2 acting with an exponential moving average of its weights (the same training otherwise).
+    "hiervla_ema": ["--policy.ema_decay=0.999"],
 }
 # Ablations that change only the low level: they start stage 2 from HierVLA's own stage-1 checkpoint, so
 # the one thing that differs from HierVLA is the change itself, and their stage 2 trains exactly as many steps as
 # HierVLA's finished stage 2 (not a wall-clock budget, which buys other step counts wherever the pace differs).
-SHARED_STAGE1 = ("hiervla_nowp", "hiervla_prefix")
+SHARED_STAGE1 = ("hiervla_nowp", "hiervla_prefix", "hiervla_ema")
 KNOWN_POLICIES = POLICIES + tuple(ABLATIONS)
 NAS_SWEEP = (1, 2, 3, 5, 10)  # Table II: executed low-level steps per chunk (chunk size 10)
 STEPS = ("demos", "probe", "train", "eval", "report")  # the order they run in
