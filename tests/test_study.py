@@ -24,7 +24,7 @@ STEPS = 12  # fixed per run, a checkpoint every 2 steps
 FLAGS = ["--quick", "--policies", "hiervla", "act", "--demos-per-task", "1", "--eval-episodes", "1",
          "--episode-length", "10", "--image-size", "64", "--vlm-size", "tiny", "--fixed-steps", str(STEPS),
          "--n-checkpoints", "6", "--batch-size", "4", "--no-nas-sweep", "--prefetch-eval", "2",
-         "--eval-workers", "2"]
+         "--ema-eval", "--eval-workers", "2"]
 ENV = {**os.environ, "HIERVLA_STUDY_HEARTBEAT_S": "0.5"}
 
 
@@ -109,9 +109,19 @@ def test_every_step_writes_its_outputs(killed_then_resumed):
     # the same final checkpoint with the next skill prefetched 2 steps early: same VLM call count
     assert res["prefetch"]["skill_prefetch_steps"] == 2 and res["prefetch"]["episodes"] == 1
     assert res["prefetch"]["vlm_calls_per_episode"] == res["policies"]["hiervla"]["eval"]["vlm_calls_per_episode"]
+    # stage 2 kept a weight average beside the trained weights and acts with the trained ones by default; the
+    # same final checkpoint was evaluated once more acting with the average
+    config = json.loads((wd / "runs" / "hiervla" / "stage2" / "train" / "checkpoints" / "last" / "pretrained_model"
+                         / "config.json").read_text())
+    assert config["ema_decay"] == 0.999 and config["act_with_ema"] is False
+    assert res["weight_average"]["eval"]["episodes"] == 1 and res["weight_average"]["decay"] == 0.999
+    ema_eval = [r for r in ledger(wd) if r["run"] == "eval/hiervla@ema/task0"]
+    assert ema_eval and "--policy.act_with_ema=true" in ema_eval[0]["cmd"]
+    plain_eval = [r for r in ledger(wd) if r["run"] == "eval/hiervla/task0"]
+    assert "act_with_ema" not in plain_eval[0]["cmd"]
     readme = (results / "README.md").read_text()
     assert "| hiervla |" in readme and "| act |" in readme and "lerobot-eval" in readme
-    assert "skill prefetch" in readme
+    assert "skill prefetch" in readme and "weight average" in readme
     assert (results / "success_per_task.png").stat().st_size > 1000
 
 
@@ -389,12 +399,31 @@ def test_the_learning_curve_is_evaluated_coarse_to_fine_so_a_cut_study_has_point
     monkeypatch.setattr(Evaluator, "one", lambda self, variant, policy, ckpt, task, extra=(): evaluated.append(
         (variant, task, ckpt.parent.name)))
     s = Settings(policies=["hiervla"], task_ids=[0, 1], nas_sweep=False, curve=True)
-    Evaluator(s, layout, Ledger(layout.root / "ledger.jsonl")).run_all()
+    skipped = Evaluator(s, layout, Ledger(layout.root / "ledger.jsonl")).run_all()
     assert evaluated[:2] == [("hiervla", 0, "last"), ("hiervla", 1, "last")]  # the final checkpoint
     order = [v for v, t, _ in evaluated[2::2]]
     assert order == [f"hiervla@step{k}" for k in (3108, 1554, 4662, 6216, 1375, 40)]
     assert all(ck == f"{int(v.split('@step')[1]):06d}" for v, _, ck in evaluated[2:])  # each its own checkpoint
     assert [t for _, t, _ in evaluated[2:]] == [0, 1] * 6
+    # these checkpoints hold no weight average (no ema_decay in their config): said, not evaluated as if they did
+    assert [x for x in skipped if x.startswith("hiervla@ema: not evaluated")]
+
+    # checkpoints whose stage 2 kept a weight average: the final one acting with it, then each intermediate
+    # checkpoint with the trained weights and with the average, one after the other
+    for step in steps:
+        (out / "checkpoints" / f"{step:06d}" / "pretrained_model" / "config.json").write_text(
+            json.dumps({"type": "hiervla", "ema_decay": 0.999, "act_with_ema": False}))
+    evaluated.clear()
+    calls = []
+    monkeypatch.setattr(Evaluator, "one", lambda self, variant, policy, ckpt, task, extra=(): calls.append(
+        (variant, task, ckpt.parent.name, list(extra))))
+    assert not Evaluator(s, layout, Ledger(layout.root / "ledger.jsonl")).run_all()
+    assert [c[:3] for c in calls[:4]] == [("hiervla", 0, "last"), ("hiervla", 1, "last"),
+                                          ("hiervla@ema", 0, "last"), ("hiervla@ema", 1, "last")]
+    assert [c[0] for c in calls[4::2]] == [v for k in (3108, 1554, 4662, 6216, 1375, 40)
+                                           for v in (f"hiervla@step{k}", f"hiervla@ema@step{k}")]
+    assert all(c[2] == f"{int(c[0].split('@step')[1]):06d}" for c in calls[4:])
+    assert all(c[3] == (["--policy.act_with_ema=true"] if "@ema" in c[0] else []) for c in calls)
 
 
 def test_the_learning_curve_counts_only_the_training_each_checkpoint_holds(tmp_path):
@@ -434,3 +463,43 @@ def test_the_learning_curve_counts_only_the_training_each_checkpoint_holds(tmp_p
     # stage 1 holds 1049 - 120 = 929 s; stage 2's checkpoints 1100 s and 2000 s after it began again
     assert [(p["step"], p["train_wall_s"]) for p in points] == [(1000, 929.0 + 1100.0), (2000, 929.0 + 2000.0)]
     assert missing == [40]
+
+
+def test_the_report_puts_each_checkpoint_with_its_weight_average_beside_the_trained_weights(tmp_path):
+    """`hiervla@ema` evaluations (the same checkpoints acting with their weight average) are reported beside
+    the trained weights' results of the same checkpoints, and their curve is drawn from its own evaluations."""
+    from lerobot_hiervla.study.ledger import Ledger
+    from lerobot_hiervla.study.protocol import Layout, Settings
+    from lerobot_hiervla.study.report import collect, markdown
+
+    layout = Layout(tmp_path / "wd")
+    for run, state in {"hiervla/stage1": {"done": True, "steps_reached": 100, "checkpoint_times": {"100": 60.0}},
+                       "hiervla/stage2": {"done": True, "steps_reached": 400,
+                                          "checkpoint_times": {"200": 300.0, "400": 600.0}}}.items():
+        layout.run(run).mkdir(parents=True)
+        (layout.run(run) / "state.json").write_text(json.dumps(state))
+    layout.ledger.write_text("")
+    results = {"hiervla": [True, False], "hiervla@step200": [False, False],
+               "hiervla@ema": [True, True], "hiervla@ema@step200": [True, False]}
+    for variant, successes in results.items():
+        d = layout.eval_dir(variant, 0)
+        d.mkdir(parents=True)
+        (d / "eval_info.json").write_text(json.dumps({"per_task": [{"metrics": {"successes": successes}}]}))
+    s = Settings(policies=["hiervla"], task_ids=[0], nas_sweep=False, curve=True)
+    res = collect(s, layout, Ledger(layout.ledger))
+    avg = res["weight_average"]
+    assert avg["eval"]["successes"] == 2 and avg["eval"]["episodes"] == 2
+    assert [(p["step"], p["success_rate"]) for p in avg["curve"]] == [(200, 0.5), (400, 1.0)]
+    assert [(p["step"], p["success_rate"]) for p in res["learning_curves"]["hiervla"]] == [(200, 0.0), (400, 0.5)]
+    assert res["learning_curves"]["hiervla@ema"] == avg["curve"]
+    assert [(p["train_wall_s"]) for p in avg["curve"]] == [360.0, 660.0]  # stage 1's 60 s included
+    text = markdown(res, s, layout)
+    assert "| stage-2 step 200 | 0.0 | 50.0 | 2 |" in text and "| final | 50.0 | 100.0 | 2 |" in text
+    assert "task 0: 1 / 2" in text
+    # without its evaluations the variant is listed as not run, never filled in
+    import shutil
+    shutil.rmtree(layout.evals / "hiervla@ema")
+    res = collect(s, layout, Ledger(layout.ledger))
+    assert "weight_average" not in res
+    assert any(x.startswith("hiervla@ema (HierVLA acting with its weight average): not evaluated")
+               for x in res["not_run"])

@@ -137,6 +137,10 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--nas-sweep", dest="nas_sweep", action="store_true", help="run it with --quick too")
     p.add_argument("--no-curve", dest="curve", action="store_false",
                    help="skip evaluating intermediate checkpoints (learning curve)")
+    p.add_argument("--no-ema-eval", dest="ema_eval", action="store_false",
+                   help="skip evaluating HierVLA's checkpoints with the weight average its stage 2 keeps "
+                        "(--policy.act_with_ema=true; the final one, and the intermediate ones with the curve)")
+    p.add_argument("--ema-eval", dest="ema_eval", action="store_true", help="run it with --quick too")
     p.add_argument("--prefetch-eval", type=int, default=d.prefetch_eval, metavar="K",
                    help="also evaluate the final HierVLA with its next skill computed K steps early "
                         "(--policy.skill_prefetch_steps=K; default 0: off)")

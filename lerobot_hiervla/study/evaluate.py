@@ -7,7 +7,8 @@ has `eval_info.json` and is skipped on rerun; an unfinished folder is removed an
 Variants: `<policy>` (its final checkpoint), `<hiervla>@nas<k>` (Table II: the final HierVLA checkpoint
 at `--policy.n_action_steps=k`; k=1 is the plain evaluation), `hiervla@prefetch<K>` (the final HierVLA with
 `--policy.skill_prefetch_steps=K`), `<policy>@step<N>` (an intermediate
-checkpoint, for the learning curve of HierVLA and the best peer). The intermediate checkpoints are evaluated
+checkpoint, for the learning curve of HierVLA and the best peer), `hiervla@ema` and `hiervla@ema@step<N>` (the
+same checkpoints acting with the weight average HierVLA's stage 2 keeps, `--policy.act_with_ema=true`). The intermediate checkpoints are evaluated
 coarse to fine (`coarse_to_fine`), so a study stopped part-way through its curve has points spread over the
 whole run rather than only its first steps.
 """
@@ -28,6 +29,14 @@ from lerobot_hiervla.study.run_checkpoints import checkpoints, last_checkpoint
 from lerobot_hiervla.study.train import final_run_dir
 
 STATS_FILE = "policy_stats.json"
+EMA_VARIANT = "hiervla@ema"
+ACT_WITH_EMA = ["--policy.act_with_ema=true"]
+
+
+def has_weight_average(ckpt: Path) -> bool:
+    """Whether a HierVLA checkpoint carries a weight average (its stage 2 trained with ema_decay > 0)."""
+    config = Path(ckpt) / "config.json"
+    return config.is_file() and float(json.loads(config.read_text()).get("ema_decay", 0.0)) > 0
 
 
 def eval_info(layout: Layout, variant: str, task_id: int) -> dict | None:
@@ -149,13 +158,22 @@ class Evaluator:
                 k = self.s.prefetch_eval
                 jobs += [(f"{p}@prefetch{k}", p, ckpt, t, [f"--policy.skill_prefetch_steps={k}"])
                          for t in self.s.task_ids]
+        with_average = "hiervla" in ready and self.s.ema_eval and has_weight_average(ready["hiervla"])
+        if "hiervla" in ready and self.s.ema_eval and not with_average:
+            skipped.append(f"{EMA_VARIANT}: not evaluated, the checkpoint holds no weight average (its stage 2 "
+                           "trained with --policy.ema_decay=0)")
+        if with_average:
+            jobs += [(EMA_VARIANT, "hiervla", ready["hiervla"], t, ACT_WITH_EMA) for t in self.s.task_ids]
         self.run_jobs(jobs)
         if self.s.curve:  # the best peer is known once the final evaluations are in
             jobs = []
             for p in curve_policies(self.L, list(ready), self.s.task_ids):
                 found = checkpoints(final_run_dir(self.L, p))
                 *inner, final = found  # steps, ascending; the last is the final checkpoint, evaluated above
-                jobs += [(f"{p}@step{step}", p, found[step], t) for step in coarse_to_fine(inner, final)
-                         for t in self.s.task_ids]
+                for step in coarse_to_fine(inner, final):
+                    jobs += [(f"{p}@step{step}", p, found[step], t) for t in self.s.task_ids]
+                    if p == "hiervla" and with_average:  # paired with the trained weights, checkpoint by checkpoint
+                        jobs += [(f"{EMA_VARIANT}@step{step}", p, found[step], t, ACT_WITH_EMA)
+                                 for t in self.s.task_ids]
             self.run_jobs(jobs)
         return skipped

@@ -26,14 +26,17 @@ ABLATIONS = {
     "hiervla_nowp": ["--policy.low_level_conditioning=skill"],
     # The low level whose conditioning is computed once per call: does the faster design cost success?
     "hiervla_prefix": ["--policy.low_level_attention=prefix"],
-    # Stage 2 acting with an exponential moving average of its weights (the same training otherwise).
-    "hiervla_ema": ["--policy.ema_decay=0.999"],
 }
 # Ablations that change only the low level: they start stage 2 from HierVLA's own stage-1 checkpoint, so
 # the one thing that differs from HierVLA is the change itself, and their stage 2 trains exactly as many steps as
 # HierVLA's finished stage 2 (not a wall-clock budget, which buys other step counts wherever the pace differs).
-SHARED_STAGE1 = ("hiervla_nowp", "hiervla_prefix", "hiervla_ema")
+SHARED_STAGE1 = ("hiervla_nowp", "hiervla_prefix")
 KNOWN_POLICIES = POLICIES + tuple(ABLATIONS)
+# Every HierVLA stage 2 keeps an average of its weights beside the trained ones (`WeightAverage`): the average
+# never feeds back into training, so one run gives both models, and evaluating each from the same checkpoint
+# compares them on the same weight trajectory (a second run would only repeat the first). Its checkpoints act
+# with the trained weights, as the study's HierVLA always has; the `hiervla@ema` variants act with the average.
+EMA_DECAY = 0.999
 NAS_SWEEP = (1, 2, 3, 5, 10)  # Table II: executed low-level steps per chunk (chunk size 10)
 STEPS = ("demos", "probe", "train", "eval", "report")  # the order they run in
 DEFAULT_STEPS = ("demos", "train", "eval", "report")  # `probe` (learning rates on the training data) on request
@@ -63,6 +66,7 @@ class Settings:
     episode_length: int | None = None  # lerobot-eval --env.episode_length (None = LeRobot's per-suite max)
     nas_sweep: bool = True
     curve: bool = True  # evaluate intermediate checkpoints of HierVLA and the best peer
+    ema_eval: bool = True  # also evaluate HierVLA's checkpoints acting with its stage 2's weight average
     prefetch_eval: int = 0  # K > 0: also evaluate the final HierVLA with --policy.skill_prefetch_steps=K
     eval_workers: int = 1  # lerobot-eval processes at once (one (policy, task) each; results do not depend on it)
     demo_workers: int = 1  # hiervla-demos simulator processes (each episode is seeded by its init state, not its worker)
@@ -88,7 +92,7 @@ def quick_settings(s: Settings, explicit: set[str]) -> Settings:
     # Episodes are cut at 100 steps: a quick run checks the plumbing (its policies train for minutes and do
     # not succeed), and 280-step libero_object episodes cost ~10 min each on a busy 2-core CPU.
     quick = dict(task_ids=s.task_ids[:1], demos_per_task=3, train_minutes=3.0, eval_episodes=2,
-                 n_checkpoints=2, curve=False, nas_sweep=False, episode_length=100, probe_steps=40)
+                 n_checkpoints=2, curve=False, nas_sweep=False, ema_eval=False, episode_length=100, probe_steps=40)
     for k, v in quick.items():
         if k not in explicit:
             setattr(s, k, v)
@@ -192,6 +196,9 @@ CHANGES = {
          "CPU budget; these sizes learned in a trial here"),
         (f"--policy.tokenizer_max_length={TOKENS}", "the byte-level tokenizer spends one token per character"),
         ("stage 2 --policy.skill_cache_dir=<workdir>/skill_cache", "cache inside the workdir; its build counts in the budget"),
+        (f"stage 2 --policy.ema_decay={EMA_DECAY} --policy.act_with_ema=false",
+         "keeps an average of the trained weights beside them (training unchanged; its update costs ~14 ms of a "
+         "~0.5 s step here); the hiervla rows act with the trained weights, the hiervla@ema rows with the average"),
     ],
     "smolvla": [
         ("--policy.vlm_model_name=<workdir>/vlm --policy.load_vlm_weights=true",
@@ -283,7 +290,8 @@ def hiervla_stage_flags(stage: str, skill_checkpoint: Path | None, layout: Layou
         return ["--policy.stage=skill", "--policy.freeze_vlm_text=false", "--policy.freeze_vision_encoder=false"]
     return ["--policy.stage=control", f"--policy.skill_checkpoint={skill_checkpoint}",
             "--policy.use_skill_cache=true", f"--policy.skill_cache_dir={layout.skill_cache}",
-            "--policy.freeze_vlm_text=false", "--policy.freeze_vision_encoder=false"]
+            "--policy.freeze_vlm_text=false", "--policy.freeze_vision_encoder=false",
+            f"--policy.ema_decay={EMA_DECAY}", "--policy.act_with_ema=false"]
 
 
 def training_episodes(layout: Layout, settings: Settings) -> list[int] | None:

@@ -13,11 +13,11 @@ import shlex
 from pathlib import Path
 
 from lerobot_hiervla.study.data import demos_command, training_records
-from lerobot_hiervla.study.evaluate import STATS_FILE, curve_policies, eval_info, task_success
+from lerobot_hiervla.study.evaluate import EMA_VARIANT, STATS_FILE, curve_policies, eval_info, task_success
 from lerobot_hiervla.study.ledger import Ledger
 from lerobot_hiervla.study.probe import PROBE_FILE, per_policy
 from lerobot_hiervla.study.protocol import (
-    ABLATIONS, CHANGES, EVAL_OVERRIDES, NAS_SWEEP, SHARED_STAGE1, Layout, Settings, base_policy,
+    ABLATIONS, CHANGES, EMA_DECAY, EVAL_OVERRIDES, NAS_SWEEP, SHARED_STAGE1, Layout, Settings, base_policy,
 )
 from lerobot_hiervla.study.divergence import diverged_runs
 from lerobot_hiervla.study.train import STEAL_NOTICE, run_names, training_summary
@@ -98,10 +98,12 @@ def model_time(t: float, given: list[tuple[float, float]]) -> float:
     return t - sum(s for at, s in given if at < t)
 
 
-def curve(layout: Layout, ledger: Ledger, policy: str, task_ids, final: dict) -> tuple[list[dict], list[int]]:
+def curve(layout: Layout, ledger: Ledger, policy: str, task_ids, final: dict,
+          variant: str | None = None) -> tuple[list[dict], list[int]]:
     """(points, missing): (training s, steps, success) per checkpoint evaluated on every task, and the steps of
     the intermediate checkpoints that are not, so a curve that is still being evaluated is never drawn from
-    some of the tasks. Training s is the time in the checkpoint's model: HierVLA's includes its stage 1 up to
+    some of the tasks. `variant`: the evaluations' name when it is not the policy's (`hiervla@ema`: the same
+    checkpoints acting with their weight average; `final` is then that variant's final result). Training s is the time in the checkpoint's model: HierVLA's includes its stage 1 up to
     the final stage-1 checkpoint, and neither counts training that cuts lost (given back, see `refunds`)."""
     runs = run_names(policy)
     offset = 0.0
@@ -120,7 +122,7 @@ def curve(layout: Layout, ledger: Ledger, policy: str, task_ids, final: dict) ->
     kept = state.get("checkpoints", state.get("checkpoint_times", {}))  # a deleted checkpoint is never evaluated
     for step, t in sorted(state.get("checkpoint_times", {}).items(), key=lambda kv: int(kv[0])):
         is_last = int(step) == state.get("steps_reached")
-        r = final if is_last else variant_results(layout, f"{policy}@step{int(step)}", task_ids)
+        r = final if is_last else variant_results(layout, f"{variant or policy}@step{int(step)}", task_ids)
         if r.get("episodes") and r["tasks_evaluated"] == len(task_ids):
             points.append({"step": int(step), "train_wall_s": round(offset + model_time(t, given), 1),
                            "success_rate": r["success_rate"], "episodes": r["episodes"]})
@@ -188,6 +190,18 @@ def collect(s: Settings, layout: Layout, ledger: Ledger) -> dict:
                                "per_task": {t: v["success_rate"] for t, v in r["per_task"].items()}}
         else:
             res["not_run"].append(f"hiervla skill_prefetch_steps={k}: not evaluated")
+    if "hiervla" in s.policies and s.ema_eval:
+        r = variant_results(layout, EMA_VARIANT, s.task_ids)
+        if r["episodes"]:
+            pts, missing = curve(layout, ledger, "hiervla", s.task_ids, r, variant=EMA_VARIANT)
+            res["weight_average"] = {"decay": EMA_DECAY, "eval": r, "curve": pts}
+            if len(pts) > 1:
+                res["learning_curves"][EMA_VARIANT] = pts
+            if missing and "hiervla" in with_curve:
+                res["not_run"].append(f"learning curve of {EMA_VARIANT}: the checkpoints at steps {missing} are not "
+                                      "evaluated with the weight average on every task yet")
+        else:
+            res["not_run"].append(f"{EMA_VARIANT} (HierVLA acting with its weight average): not evaluated")
     probe = layout.root / PROBE_FILE
     if probe.is_file():
         res["lr_probe"] = per_policy(json.loads(probe.read_text()))
@@ -235,6 +249,29 @@ def probe_table(probe: dict) -> list[str]:
     if seen:
         lines += ["", f"{', '.join(seen)}: more samples than training frames, so the later losses are partly on "
                   "frames already trained on (they also measure memorisation)."]
+    return lines
+
+
+def weight_average_table(res: dict) -> list[str]:
+    """The same HierVLA checkpoints acting with the trained weights and with their weight average, side by side."""
+    avg, plain = res["weight_average"], res["policies"]["hiervla"]["eval"]
+    trained = {p["step"]: p for p in res["learning_curves"].get("hiervla", [])}
+    lines = ["", f"## HierVLA acting with its stage 2's weight average (EMA, decay {avg['decay']})", "",
+             "The same checkpoints, each evaluated twice on the same init states and seeds: with the weights "
+             f"training left (`hiervla`) and with the average stage 2 kept beside them (`{EMA_VARIANT}`).", "",
+             "| checkpoint | trained weights % | weight average % | episodes each |", "|---|---:|---:|---:|"]
+    final_step = res["policies"]["hiervla"]["train_steps"].get("hiervla/stage2")
+    for p in avg["curve"]:
+        if p["step"] == final_step:
+            continue
+        other = trained.get(p["step"])
+        lines.append(f"| stage-2 step {p['step']} | {pct(other['success_rate']) if other else 'not run'} | "
+                     f"{pct(p['success_rate'])} | {p['episodes']} |")
+    ev = avg["eval"]
+    per_task = ", ".join(f"task {t}: {plain['per_task'][t]['successes'] if t in plain['per_task'] else '–'} / "
+                         f"{r['successes']}" for t, r in ev["per_task"].items())
+    lines += [f"| final | {pct(plain['success_rate'])} | {pct(ev['success_rate'])} | {ev['episodes']} |", "",
+              f"Final checkpoint, successes per task (trained / average): {per_task}."]
     return lines
 
 
@@ -318,6 +355,8 @@ def markdown(res: dict, s: Settings, layout: Layout) -> str:
                   f"| 0 | {pct(plain['success_rate'])} | {plain['episodes']} | {plain['vlm_calls_per_episode'] or '–'} |",
                   f"| {r['skill_prefetch_steps']} | {pct(r['success_rate'])} | {r['episodes']} | "
                   f"{r['vlm_calls_per_episode'] or '–'} |"]
+    if res.get("weight_average"):
+        lines += weight_average_table(res)
     if res.get("lr_probe"):
         lines += probe_table(res["lr_probe"])
     figs = res.get("figures", {})
