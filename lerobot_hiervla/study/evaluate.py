@@ -8,8 +8,8 @@ Variants: `<policy>` (its final checkpoint), `<hiervla>@nas<k>` (Table II: the f
 at `--policy.n_action_steps=k`; k=1 is the plain evaluation), `hiervla@prefetch<K>` (the final HierVLA with
 `--policy.skill_prefetch_steps=K`), `<policy>@step<N>` (an intermediate
 checkpoint, for the learning curve of HierVLA and the best peer), `hiervla@ema` and `hiervla@ema@step<N>` (the
-same checkpoints acting with the weight average HierVLA's stage 2 keeps, `--policy.act_with_ema=true`). The intermediate checkpoints are evaluated
-coarse to fine (`coarse_to_fine`), so a study stopped part-way through its curve has points spread over the
+same checkpoints acting with the weight average HierVLA's stage 2 keeps, `--policy.act_with_ema=true`). The
+intermediate checkpoints are evaluated coarse to fine (`coarse_to_fine`), so a study stopped part-way through its curve has points spread over the
 whole run rather than only its first steps.
 """
 
@@ -158,8 +158,9 @@ class Evaluator:
                 k = self.s.prefetch_eval
                 jobs += [(f"{p}@prefetch{k}", p, ckpt, t, [f"--policy.skill_prefetch_steps={k}"])
                          for t in self.s.task_ids]
-        with_average = "hiervla" in ready and self.s.ema_eval and has_weight_average(ready["hiervla"])
-        if "hiervla" in ready and self.s.ema_eval and not with_average:
+        wants_average = "hiervla" in ready and self.s.ema_eval
+        with_average = wants_average and has_weight_average(ready["hiervla"])
+        if wants_average and not with_average:
             skipped.append(f"{EMA_VARIANT}: not evaluated, the checkpoint holds no weight average (its stage 2 "
                            "trained with --policy.ema_decay=0)")
         if with_average:

@@ -103,8 +103,9 @@ def curve(layout: Layout, ledger: Ledger, policy: str, task_ids, final: dict,
     """(points, missing): (training s, steps, success) per checkpoint evaluated on every task, and the steps of
     the intermediate checkpoints that are not, so a curve that is still being evaluated is never drawn from
     some of the tasks. `variant`: the evaluations' name when it is not the policy's (`hiervla@ema`: the same
-    checkpoints acting with their weight average; `final` is then that variant's final result). Training s is the time in the checkpoint's model: HierVLA's includes its stage 1 up to
-    the final stage-1 checkpoint, and neither counts training that cuts lost (given back, see `refunds`)."""
+    checkpoints acting with their weight average; `final` is then that variant's final result). Training s is
+    the time in the checkpoint's model: HierVLA's includes its stage 1 up to the final stage-1 checkpoint, and
+    neither counts training that cuts lost (given back, see `refunds`)."""
     runs = run_names(policy)
     offset = 0.0
     for r in runs[:-1]:
