@@ -478,7 +478,10 @@ def test_the_report_puts_each_checkpoint_with_its_weight_average_beside_the_trai
                                           "checkpoint_times": {"200": 300.0, "400": 600.0}}}.items():
         layout.run(run).mkdir(parents=True)
         (layout.run(run) / "state.json").write_text(json.dumps(state))
-    layout.ledger.write_text("")
+    kept, aside = "lerobot-train --policy.type=hiervla --steps=100", "lerobot-train --policy.type=hiervla --steps=40"
+    layout.ledger.write_text("".join(json.dumps(r) + "\n" for r in [
+        {"run": "hiervla/stage2.no-average-1", "kind": "calibrate", "cmd": aside, "wall_s": 30.0},
+        {"run": "hiervla/stage1", "kind": "train", "cmd": kept, "wall_s": 60.0}]))
     results = {"hiervla": [True, False], "hiervla@step200": [False, False],
                "hiervla@ema": [True, True], "hiervla@ema@step200": [True, False]}
     for variant, successes in results.items():
@@ -496,6 +499,9 @@ def test_the_report_puts_each_checkpoint_with_its_weight_average_beside_the_trai
     text = markdown(res, s, layout)
     assert "| stage-2 step 200 | 0.0 | 50.0 | 2 |" in text and "| final | 50.0 | 100.0 | 2 |" in text
     assert "task 0: 1 / 2" in text
+    # the set-aside try's command is listed, marked as in no reported model; the kept run's is not marked
+    assert f"{aside}  # hiervla/stage2.no-average-1: set aside, in no reported model" in text.splitlines()
+    assert kept in text.splitlines()
     # without its evaluations the variant is listed as not run, never filled in
     import shutil
     shutil.rmtree(layout.evals / "hiervla@ema")

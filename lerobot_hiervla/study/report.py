@@ -380,7 +380,10 @@ def markdown(res: dict, s: Settings, layout: Layout) -> str:
         key = rec["run"].rsplit("/task", 1)[0] if rec.get("kind") == "eval" else (rec.get("run"), rec.get("kind"))
         if rec.get("cmd") and key not in seen and rec.get("kind") != "demos":
             seen.add(key)
-            lines.append(rec["cmd"])
+            # a run set aside (`<run>.<why>-<k>`: diverged, or trained with other flags) made no reported model,
+            # and a reader rerunning the list must not mistake its command for one that did
+            aside = rec.get("kind") != "eval" and "." in rec["run"].rsplit("/", 1)[-1]
+            lines.append(rec["cmd"] + (f"  # {rec['run']}: set aside, in no reported model" if aside else ""))
     rerun = ["hiervla-study", "--workdir", str(layout.root)]
     for p, flags in s.policy_flags.items():
         rerun += [a for f in flags for a in ("--policy-flag", f"{p}={f}")]
