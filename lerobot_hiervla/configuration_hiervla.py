@@ -18,6 +18,7 @@ from .state_features import ROTATION_MODES
 
 STAGES = ("skill", "control", "joint")
 SMOLVLM2_500M = "HuggingFaceTB/SmolVLM2-500M-Video-Instruct"
+STAGE2_EMA_DECAY = 0.999  # ema_decay's default in stage 2 (see the field)
 
 
 @PreTrainedConfig.register_subclass("hiervla")
@@ -127,8 +128,11 @@ class HierVLAConfig(PreTrainedConfig):
     skill_cache_batch_size: int = 16
     # Stage 2: > 0 keeps an exponential moving average of the waypoint decoder and low level (decay per
     # optimizer step: 0.999 averages over the last ~1000 steps), acts with it and saves it with every
-    # checkpoint. 0 = off: act with the last weights.
-    ema_decay: float = 0.0
+    # checkpoint. 0 = off: act with the last weights. None = STAGE2_EMA_DECAY in stage 2 ("control") and 0
+    # otherwise. On by default because a checkpoint taken while the learning rate is still high acts with
+    # the noise of its last updates: in the learning study, checkpoints in the middle of stage 2 scored 20-56
+    # points higher with the average, and at no checkpoint more than one episode of 50 lower.
+    ema_decay: float | None = None
     # With ema_decay > 0, act with the average (True) or with the live weights (False): one checkpoint holds
     # both, so `lerobot-eval --policy.act_with_ema=false` evaluates the live weights of the same run.
     act_with_ema: bool = True
@@ -279,6 +283,8 @@ class HierVLAConfig(PreTrainedConfig):
         )
         need(self.eef_pose_dims >= 1, f"eef_pose_dims={self.eef_pose_dims} must be >= 1.")
         need(self.skill_cache_batch_size >= 1, "skill_cache_batch_size must be >= 1.")
+        if self.ema_decay is None:
+            self.ema_decay = STAGE2_EMA_DECAY if self.stage == "control" else 0.0
         need(0.0 <= self.ema_decay < 1.0, f"ema_decay={self.ema_decay} must be in [0, 1) (0 = no weight average).")
         need(
             self.ema_decay == 0.0 or self.stage == "control",

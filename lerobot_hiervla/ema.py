@@ -9,6 +9,8 @@ modules and one in-place lerp per optimizer step.
 from __future__ import annotations
 
 import copy
+import json
+from pathlib import Path
 
 import torch
 from torch import nn
@@ -63,3 +65,18 @@ class WeightAverage(nn.Module):
 
     def __getitem__(self, name: str) -> nn.Module:
         return self.shadow[name]
+
+
+def saved_without_ema_field(pretrained_name_or_path, **hub_kwargs) -> bool:
+    """Whether a checkpoint's config.json lacks `ema_decay`: it was saved before the field existed, when stage 2
+    kept no weight average, so its weights hold none (while the field's default now gives stage 2 one)."""
+    folder = Path(pretrained_name_or_path)
+    if folder.is_dir():
+        config_file = folder / "config.json"
+    else:  # a hub id: the config LeRobot has just fetched, from the local cache
+        from huggingface_hub import hf_hub_download
+
+        keep = ("revision", "cache_dir", "token", "local_files_only")  # what hf_hub_download accepts
+        config_file = Path(hf_hub_download(str(pretrained_name_or_path), "config.json",
+                                           **{k: v for k, v in hub_kwargs.items() if k in keep}))
+    return config_file.is_file() and "ema_decay" not in json.loads(config_file.read_text())

@@ -38,7 +38,7 @@ from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LAN
 
 from .atomic_io import atomic_save_folder
 from .configuration_hiervla import HierVLAConfig
-from .ema import WeightAverage
+from .ema import WeightAverage, saved_without_ema_field
 from .future_states import StateTable
 from .high_level import HighLevel
 from .losses import (
@@ -122,12 +122,12 @@ class HierVLAPolicy(PreTrainedPolicy):
         silently random-initialised part would evaluate as a broken policy."""
         from lerobot.configs import PreTrainedConfig
 
+        hub_kwargs = {k: kwargs[k] for k in ("force_download", "resume_download", "proxies", "token",
+                                             "cache_dir", "local_files_only", "revision") if k in kwargs}
         if config is None:
-            hub_keys = ("force_download", "resume_download", "proxies", "token", "cache_dir",
-                        "local_files_only", "revision")
-            config = PreTrainedConfig.from_pretrained(
-                pretrained_name_or_path, **{k: kwargs[k] for k in hub_keys if k in kwargs}
-            )
+            config = PreTrainedConfig.from_pretrained(pretrained_name_or_path, **hub_kwargs)
+        if config.ema_decay > 0 and saved_without_ema_field(pretrained_name_or_path, **hub_kwargs):
+            config.ema_decay = 0.0  # what it trained with; its weights hold no average to load or act with
         return super().from_pretrained(
             pretrained_name_or_path, config=config, strict=strict, _weights_from_checkpoint=True, **kwargs
         )

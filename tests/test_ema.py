@@ -101,3 +101,47 @@ def test_ema_decay_is_validated():
         HierVLAConfig(stage="control", skill_checkpoint="stage1/pretrained_model", ema_decay=1.0)
     with pytest.raises(ValueError, match="ema_decay=0.99 .*stage='skill'.*--policy.ema_decay=0"):
         HierVLAConfig(stage="skill", ema_decay=0.99)
+
+
+def test_stage2_keeps_and_acts_with_the_average_by_default(tiny_vlm, tiny_dataset, stage1_checkpoint, tmp_path):
+    from lerobot.configs import PreTrainedConfig
+
+    from lerobot_hiervla.configuration_hiervla import STAGE2_EMA_DECAY, HierVLAConfig
+
+    assert HierVLAConfig(stage="skill").ema_decay == 0.0  # stage 1 trains the high level: nothing to average
+    assert HierVLAConfig(stage="joint", skill_horizon=1).ema_decay == 0.0
+    cfg = tiny_config(tiny_vlm, stage="control", skill_checkpoint=str(stage1_checkpoint))
+    assert cfg.ema_decay == STAGE2_EMA_DECAY == 0.999 and cfg.act_with_ema
+    policy = make_tiny_policy(cfg, tiny_dataset)
+    assert policy.weight_average is not None and policy.weight_average.decay == 0.999
+    decoder, low_level = policy.acting_modules()
+    assert decoder is policy.weight_average["waypoint_decoder"] and low_level is policy.weight_average["low_level"]
+    cfg._save_pretrained(tmp_path)  # the checkpoint records the value it trained with, not "default"
+    assert PreTrainedConfig.from_pretrained(tmp_path).ema_decay == 0.999
+
+    off = make_tiny_policy(tiny_config(tiny_vlm, stage="control", skill_checkpoint=str(stage1_checkpoint),
+                                       ema_decay=0.0), tiny_dataset)
+    assert off.weight_average is None and off.acting_modules() == (off.waypoint_decoder, off.low_level)
+
+
+def test_a_checkpoint_saved_before_the_field_loads_without_an_average(tiny_vlm, tiny_dataset, stage1_checkpoint,
+                                                                      tmp_path):
+    """A stage-2 checkpoint whose config.json has no `ema_decay` trained without an average; the field's
+    default must not make its (strict) load look for one."""
+    import json
+
+    from lerobot_hiervla.modeling_hiervla import HierVLAPolicy
+
+    cfg = tiny_config(tiny_vlm, stage="control", skill_checkpoint=str(stage1_checkpoint), ema_decay=0.0)
+    policy = make_tiny_policy(cfg, tiny_dataset)
+    policy.save_pretrained(tmp_path)
+    saved = json.loads((tmp_path / "config.json").read_text())
+    del saved["ema_decay"]
+    (tmp_path / "config.json").write_text(json.dumps(saved))
+    loaded = HierVLAPolicy.from_pretrained(tmp_path)
+    assert loaded.config.ema_decay == 0.0 and loaded.weight_average is None
+    assert all(torch.equal(v, policy.state_dict()[k]) for k, v in loaded.state_dict().items())
+    with pytest.raises(RuntimeError, match="weight_average"):  # a checkpoint that claims one must hold it
+        saved["ema_decay"] = 0.999
+        (tmp_path / "config.json").write_text(json.dumps(saved))
+        HierVLAPolicy.from_pretrained(tmp_path)

@@ -241,7 +241,8 @@ def test_training_builds_the_decoder_inputs_select_action_builds(tiny_vlm, tiny_
     cfg = tiny_config(tiny_vlm, stage="control", skill_checkpoint=str(stage1_checkpoint))
     policy = make_tiny_policy(cfg, tiny_dataset).eval()
     seen = []
-    policy.waypoint_decoder.register_forward_hook(
+    acting_decoder, _ = policy.acting_modules()  # stage 2's weight average, by default
+    acting_decoder.register_forward_hook(
         lambda mod, args, out: seen.append([a.clone() if torch.is_tensor(a) else a for a in args]))
     policy.reset()
     frames = list(range(30, 60))
