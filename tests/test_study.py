@@ -509,3 +509,71 @@ def test_the_report_puts_each_checkpoint_with_its_weight_average_beside_the_trai
     assert "weight_average" not in res
     assert any(x.startswith("hiervla@ema (HierVLA acting with its weight average): not evaluated")
                for x in res["not_run"])
+
+
+def test_the_sweep_at_more_seeds_evaluates_every_row_again_and_pools_only_whole_sweeps(tmp_path, monkeypatch):
+    """`--sweep-seeds`: every n_action_steps row again at each seed (that seed's lerobot-eval `--seed`, never the
+    study's), and the report pools a row over the seeds whose whole sweep is in, so each pooled row counts the
+    same episodes."""
+    from lerobot_hiervla.study.cli import run_study
+    from lerobot_hiervla.study.evaluate import Evaluator
+    from lerobot_hiervla.study.ledger import Ledger
+    from lerobot_hiervla.study.protocol import NAS_SWEEP, Layout, Settings
+    from lerobot_hiervla.study.report import collect, markdown
+
+    layout = Layout(tmp_path / "wd")
+    out = layout.run("hiervla") / "stage2" / "train"
+    ck = out / "checkpoints" / "000400"
+    (ck / "pretrained_model").mkdir(parents=True)
+    (ck / "pretrained_model" / "train_config.json").write_text("{}")
+    (ck / "training_state").mkdir()
+    (ck / "training_state" / "training_step.json").write_text(json.dumps({"step": 400}))
+    (out / "checkpoints" / "last").symlink_to(ck)
+    (out.parent / "state.json").write_text(json.dumps({"done": True, "steps_reached": 400}))
+    s = Settings(policies=["hiervla"], task_ids=[0, 1], eval_episodes=2, curve=False, ema_eval=False,
+                 sweep_seeds=[7, 8])
+    calls = []
+    monkeypatch.setattr(Evaluator, "one", lambda self, variant, policy, ckpt, task, extra=(): calls.append(
+        (variant, task, list(extra))))
+    assert not Evaluator(s, layout, Ledger(layout.root / "ledger.jsonl")).run_all()
+    seeded = [c for c in calls if "@seed" in c[0]]
+    assert [c[0] for c in seeded[::2]] == [("hiervla" if k == 1 else f"hiervla@nas{k}") + f"@seed{seed}"
+                                          for seed in (7, 8) for k in NAS_SWEEP]
+    assert all(c[2][0] == f"--seed={c[0].rsplit('@seed', 1)[1]}" for c in seeded)
+    assert all(("--policy.n_action_steps=1" not in c[2]) and (c[0].startswith("hiervla@seed") or
+               f"--policy.n_action_steps={c[0].split('@nas')[1].split('@')[0]}" in c[2]) for c in seeded)
+    assert not any("--seed=" in a for c in calls if "@seed" not in c[0] for a in c[2])
+    ev = Evaluator(s, layout, Ledger(layout.root / "ledger.jsonl"))
+    cmd = ev.command("hiervla", out, 0, tmp_path / "o", ["--seed=7", "--policy.n_action_steps=5"])
+    assert [a for a in cmd if a.startswith("--seed=")] == ["--seed=7"]
+    assert [a for a in ev.command("hiervla", out, 0, tmp_path / "o", []) if a.startswith("--seed=")] == ["--seed=0"]
+
+    def write(variant, task, successes):
+        d = layout.eval_dir(variant, task)
+        d.mkdir(parents=True, exist_ok=True)
+        (d / "eval_info.json").write_text(json.dumps({"per_task": [{"metrics": {"successes": successes}}]}))
+
+    for seed, hits in ((None, 2), (7, 1)):  # seed 0 (the study's): 2 of 2 per task; seed 7: 1 of 2
+        for k in NAS_SWEEP:
+            for t in (0, 1):
+                name = ("hiervla" if k == 1 else f"hiervla@nas{k}") + ("" if seed is None else f"@seed{seed}")
+                write(name, t, [True] * hits + [False] * (2 - hits) if k != 10 else [True, False])
+    write("hiervla@seed8", 0, [True, True])  # seed 8: one task of one row only
+    res = collect(s, layout, Ledger(layout.root / "ledger.jsonl"))
+    assert res["nas_sweep_seeds"]["7"]["1"] == {"success_rate": 0.5, "successes": 2, "episodes": 4}
+    assert res["nas_sweep_seeds"]["8"] == {"1": {"success_rate": 1.0, "successes": 2, "episodes": 2}}
+    pooled = res["nas_sweep_pooled"]
+    assert pooled["seeds"] == [0, 7]  # seed 8's sweep is not whole: not pooled, and said so
+    assert pooled["rows"]["1"] == {"successes": 6, "episodes": 8, "success_rate": 0.75}
+    assert pooled["rows"]["10"] == {"successes": 4, "episodes": 8, "success_rate": 0.5}
+    assert pooled["spread_points"] == 25.0
+    assert any("sweep at seed 8: not every row" in x for x in res["not_run"])
+    assert not any("sweep at seed 7" in x for x in res["not_run"])
+    text = markdown(res, s, layout)
+    assert "| 1 | 100.0 | 4 | – | 50.0 | 100.0 | 75.0 (6/8) |" in text
+    assert "highest row is 25.0 points above the lowest" in text
+
+    for bad, why in ((dict(sweep_seeds=[0]), "other than the study's own"), (dict(sweep_seeds=[3, 3]), "distinct"),
+                     (dict(sweep_seeds=[3], nas_sweep=False), "--no-nas-sweep")):
+        with pytest.raises(ValueError, match=why):
+            run_study(Settings(policies=["hiervla"], **bad), tmp_path / "refused", steps=["report"])

@@ -77,6 +77,12 @@ def run_study(settings: Settings, workdir, steps=DEFAULT_STEPS, results_dir=None
     for flag, n in (("--eval-workers", settings.eval_workers), ("--demo-workers", settings.demo_workers)):
         if n < 1:
             raise ValueError(f"{flag}={n} must be >= 1")
+    if len(set(settings.sweep_seeds)) != len(settings.sweep_seeds) or settings.seed in settings.sweep_seeds:
+        raise ValueError(f"--sweep-seeds={settings.sweep_seeds}: give distinct seeds other than the study's own "
+                         f"evaluation seed {settings.seed}, which the sweep always uses")
+    if settings.sweep_seeds and not settings.nas_sweep:
+        raise ValueError("--sweep-seeds repeats the n_action_steps sweep, which --no-nas-sweep (or --quick) turns "
+                         "off; add --nas-sweep or drop --sweep-seeds")
     if settings.eval_episodes > settings.init_state_offset:
         raise ValueError(f"--eval-episodes={settings.eval_episodes} would evaluate on init states the demos use "
                          f"(recording starts at init state {settings.init_state_offset})")
@@ -135,6 +141,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--no-nas-sweep", dest="nas_sweep", action="store_false",
                    help="skip the n_action_steps sweep (1, 2, 3, 5, 10) of the final HierVLA")
     p.add_argument("--nas-sweep", dest="nas_sweep", action="store_true", help="run it with --quick too")
+    p.add_argument("--sweep-seeds", type=int, nargs="+", default=d.sweep_seeds, metavar="SEED",
+                   help="evaluate the n_action_steps sweep again at these lerobot-eval seeds (the same init "
+                        "states, other sampling noise); the report pools them with the main seed")
     p.add_argument("--no-curve", dest="curve", action="store_false",
                    help="skip evaluating intermediate checkpoints (learning curve)")
     p.add_argument("--no-ema-eval", dest="ema_eval", action="store_false",

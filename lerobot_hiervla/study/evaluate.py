@@ -6,7 +6,8 @@ has `eval_info.json` and is skipped on rerun; an unfinished folder is removed an
 
 Variants: `<policy>` (its final checkpoint), `<hiervla>@nas<k>` (Table II: the final HierVLA checkpoint
 at `--policy.n_action_steps=k`; k=1 is the plain evaluation), `hiervla@prefetch<K>` (the final HierVLA with
-`--policy.skill_prefetch_steps=K`), `<policy>@step<N>` (an intermediate
+`--policy.skill_prefetch_steps=K`), `hiervla@seed<S>` and `hiervla@nas<k>@seed<S>` (the sweep again at
+lerobot-eval seed S, `--sweep-seeds`: the same init states with other sampling noise), `<policy>@step<N>` (an intermediate
 checkpoint, for the learning curve of HierVLA and the best peer), `hiervla@ema` and `hiervla@ema@step<N>` (the
 same checkpoints acting with the weight average HierVLA's stage 2 keeps, `--policy.act_with_ema=true`). The
 intermediate checkpoints are evaluated coarse to fine (`coarse_to_fine`), so a study stopped part-way through its curve has points spread over the
@@ -31,6 +32,17 @@ from lerobot_hiervla.study.train import final_run_dir
 STATS_FILE = "policy_stats.json"
 EMA_VARIANT = "hiervla@ema"
 ACT_WITH_EMA = ["--policy.act_with_ema=true"]
+
+
+def nas_flags(k: int) -> list[str]:
+    """lerobot-eval's flags for n_action_steps=k (none for 1, the checkpoint's own setting)."""
+    return [] if k == 1 else [f"--policy.n_action_steps={k}"]
+
+
+def sweep_variant(k: int, seed: int | None = None) -> str:
+    """The evaluation variant of the sweep's row k at an extra seed (None: the study's own seed)."""
+    name = "hiervla" if k == 1 else f"hiervla@nas{k}"
+    return name if seed is None else f"{name}@seed{seed}"
 
 
 def has_weight_average(ckpt: Path) -> bool:
@@ -90,7 +102,9 @@ class Evaluator:
         cmd = [bin_path("lerobot-eval"), f"--policy.path={ckpt}", "--policy.device=cpu", "--env.type=libero",
                f"--env.task={self.s.suite}", f"--env.task_ids=[{task_id}]", f"--env.observation_height={n}",
                f"--env.observation_width={n}", f"--eval.n_episodes={self.s.eval_episodes}", "--eval.batch_size=1",
-               f"--output_dir={out}", f"--seed={self.s.seed}", *EVAL_OVERRIDES.get(base_policy(policy), []), *extra]
+               f"--output_dir={out}", *EVAL_OVERRIDES.get(base_policy(policy), []), *extra]
+        if not any(a.startswith("--seed=") for a in extra):  # a sweep seed's job brings its own
+            cmd.insert(cmd.index(f"--output_dir={out}") + 1, f"--seed={self.s.seed}")
         if self.s.episode_length:
             cmd.append(f"--env.episode_length={self.s.episode_length}")
         return cmd
@@ -152,7 +166,7 @@ class Evaluator:
         jobs = [(p, p, ckpt, t) for p, ckpt in ready.items() for t in self.s.task_ids]
         for p, ckpt in ready.items():
             if p == "hiervla" and self.s.nas_sweep:
-                jobs += [(f"{p}@nas{k}", p, ckpt, t, [f"--policy.n_action_steps={k}"])
+                jobs += [(sweep_variant(k), p, ckpt, t, nas_flags(k))
                          for k in NAS_SWEEP[1:] for t in self.s.task_ids]  # k=1 is the plain evaluation
             if p == "hiervla" and self.s.prefetch_eval > 0:
                 k = self.s.prefetch_eval
@@ -165,6 +179,9 @@ class Evaluator:
                            "trained with --policy.ema_decay=0)")
         if with_average:
             jobs += [(EMA_VARIANT, "hiervla", ready["hiervla"], t, ACT_WITH_EMA) for t in self.s.task_ids]
+        if "hiervla" in ready and self.s.nas_sweep:  # the sweep again at each extra seed, one whole sweep at a time
+            jobs += [(sweep_variant(k, seed), "hiervla", ready["hiervla"], t, [f"--seed={seed}", *nas_flags(k)])
+                     for seed in self.s.sweep_seeds for k in NAS_SWEEP for t in self.s.task_ids]
         self.run_jobs(jobs)
         if self.s.curve:  # the best peer is known once the final evaluations are in
             jobs = []

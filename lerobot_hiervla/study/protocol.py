@@ -65,6 +65,10 @@ class Settings:
     fixed_steps: int | None = None  # skip calibration and train exactly this many steps per run
     episode_length: int | None = None  # lerobot-eval --env.episode_length (None = LeRobot's per-suite max)
     nas_sweep: bool = True
+    # More lerobot-eval seeds for the n_action_steps sweep: each evaluates the same init states again with other
+    # sampling noise, so the sweep's rows rest on more than one draw per init state (50 episodes at ~90 %
+    # success give a row a standard error of ~4 points, the size of the differences Table II looks for).
+    sweep_seeds: list[int] = field(default_factory=list)
     curve: bool = True  # evaluate intermediate checkpoints of HierVLA and the best peer
     ema_eval: bool = True  # also evaluate HierVLA's checkpoints acting with its stage 2's weight average
     prefetch_eval: int = 0  # K > 0: also evaluate the final HierVLA with --policy.skill_prefetch_steps=K

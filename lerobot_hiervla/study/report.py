@@ -13,7 +13,9 @@ import shlex
 from pathlib import Path
 
 from lerobot_hiervla.study.data import demos_command, training_records
-from lerobot_hiervla.study.evaluate import EMA_VARIANT, STATS_FILE, curve_policies, eval_info, task_success
+from lerobot_hiervla.study.evaluate import (
+    EMA_VARIANT, STATS_FILE, curve_policies, eval_info, sweep_variant, task_success,
+)
 from lerobot_hiervla.study.ledger import Ledger
 from lerobot_hiervla.study.probe import PROBE_FILE, per_policy
 from lerobot_hiervla.study.protocol import (
@@ -181,6 +183,8 @@ def collect(s: Settings, layout: Layout, ledger: Ledger) -> dict:
             else:
                 why = "off in these settings (--quick or --no-nas-sweep)" if not s.nas_sweep else "not evaluated"
                 res["not_run"].append(f"hiervla n_action_steps={k}: {why}")
+    if "hiervla" in s.policies and s.sweep_seeds:
+        sweep_at_more_seeds(s, layout, res)
     if "hiervla" in s.policies and s.prefetch_eval > 0:
         k = s.prefetch_eval
         r = variant_results(layout, f"hiervla@prefetch{k}", s.task_ids)
@@ -210,6 +214,55 @@ def collect(s: Settings, layout: Layout, ledger: Ledger) -> dict:
         why = "off in these settings (--quick or --no-curve)" if not s.curve else "no intermediate checkpoints evaluated"
         res["not_run"].append(f"learning curves: {why}")
     return res
+
+
+def sweep_at_more_seeds(s: Settings, layout: Layout, res: dict) -> None:
+    """The n_action_steps sweep at each `--sweep-seeds` seed, and every row pooled over the seeds whose whole
+    sweep is evaluated (the study's own seed included), so that each pooled row counts the same episodes."""
+    full = len(s.task_ids) * s.eval_episodes
+    per_seed = {}
+    for seed in s.sweep_seeds:
+        rows = {str(k): variant_results(layout, sweep_variant(k, seed), s.task_ids) for k in NAS_SWEEP}
+        per_seed[str(seed)] = {k: {"success_rate": r["success_rate"], "successes": r["successes"],
+                                   "episodes": r["episodes"]} for k, r in rows.items() if r["episodes"]}
+        if any(r["episodes"] < full for r in rows.values()):
+            res["not_run"].append(f"hiervla n_action_steps sweep at seed {seed}: not every row evaluated on every "
+                                  "task yet, so it is not pooled")
+    res["nas_sweep_seeds"] = per_seed
+    main = res["nas_sweep"]
+    pooled_seeds = ([s.seed] if all(main.get(str(k), {}).get("episodes") == full for k in NAS_SWEEP) else []) + [
+        int(seed) for seed, rows in per_seed.items()
+        if all(rows.get(str(k), {}).get("episodes") == full for k in NAS_SWEEP)]
+    if len(pooled_seeds) < 2:
+        return
+    res["nas_sweep_pooled"] = {"seeds": pooled_seeds, "rows": {}}
+    for k in NAS_SWEEP:
+        rows = [main[str(k)] if seed == s.seed else per_seed[str(seed)][str(k)] for seed in pooled_seeds]
+        a, n = sum(r["successes"] for r in rows), sum(r["episodes"] for r in rows)
+        res["nas_sweep_pooled"]["rows"][str(k)] = {"successes": a, "episodes": n, "success_rate": a / n}
+    rates = [r["success_rate"] for r in res["nas_sweep_pooled"]["rows"].values()]
+    res["nas_sweep_pooled"]["spread_points"] = round(100 * (max(rates) - min(rates)), 1)
+
+
+def sweep_table(res: dict) -> list[str]:
+    """Table II: one column per evaluation seed, then the pooled rows when there are any."""
+    seeds, pooled = list(res.get("nas_sweep_seeds", {})), res.get("nas_sweep_pooled")
+    main_seed = f" (seed {res['settings']['seed']})" if seeds else ""
+    head = ["n_action_steps", f"success %{main_seed}", "episodes", "VLM calls / ep"] + [f"seed {x} %" for x in seeds]
+    if pooled:
+        head.append(f"pooled over seeds {', '.join(map(str, pooled['seeds']))}")
+    lines = ["", "## HierVLA, executed low-level steps per chunk (Table II style)", "",
+             "| " + " | ".join(head) + " |", "|" + "---:|" * len(head)]
+    for k, r in res["nas_sweep"].items():
+        cells = [k, pct(r["success_rate"]), str(r["episodes"]), str(r["vlm_calls_per_episode"] or "–")]
+        cells += [pct(res["nas_sweep_seeds"][x].get(k, {}).get("success_rate")) for x in seeds]
+        if pooled:
+            p = pooled["rows"][k]
+            cells.append(f"{pct(p['success_rate'])} ({p['successes']}/{p['episodes']})")
+        lines.append("| " + " | ".join(cells) + " |")
+    if pooled:
+        lines += ["", f"Pooled, the highest row is {pooled['spread_points']} points above the lowest."]
+    return lines
 
 
 def write_report(s: Settings, layout: Layout, ledger: Ledger, results_dir: Path) -> dict:
@@ -345,10 +398,7 @@ def markdown(res: dict, s: Settings, layout: Layout) -> str:
                          f"{flags or 'the flags not recorded'}; set aside and {again} (its {d['wall_s']:.0f} s are "
                          "not charged to the new run).")
     if res["nas_sweep"]:
-        lines += ["", "## HierVLA, executed low-level steps per chunk (Table II style)", "",
-                  "| n_action_steps | success % | episodes | VLM calls / ep |", "|---:|---:|---:|---:|"]
-        for k, r in res["nas_sweep"].items():
-            lines.append(f"| {k} | {pct(r['success_rate'])} | {r['episodes']} | {r['vlm_calls_per_episode'] or '–'} |")
+        lines += sweep_table(res)
     if res.get("prefetch"):
         r, plain = res["prefetch"], res["policies"]["hiervla"]["eval"]
         lines += ["", "## HierVLA with skill prefetch (next skill computed K steps before the horizon ends)", "",
