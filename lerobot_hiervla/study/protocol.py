@@ -201,8 +201,9 @@ CHANGES = {
         (f"--policy.tokenizer_max_length={TOKENS}", "the byte-level tokenizer spends one token per character"),
         ("stage 2 --policy.skill_cache_dir=<workdir>/skill_cache", "cache inside the workdir; its build counts in the budget"),
         (f"stage 2 --policy.ema_decay={EMA_DECAY} --policy.act_with_ema=false",
-         "keeps an average of the trained weights beside them (training unchanged; its update costs ~14 ms of a "
-         "~0.5 s step here); the hiervla rows act with the trained weights, the hiervla@ema rows with the average"),
+         "stage 2 keeps an average of the trained weights beside them by default and acts with it; the hiervla "
+         "rows act with the trained weights, as the peers (which keep no average) do, and the hiervla@ema rows "
+         "with the average (training unchanged; its update costs ~14 ms of a ~0.5 s step here)"),
     ],
     "smolvla": [
         ("--policy.vlm_model_name=<workdir>/vlm --policy.load_vlm_weights=true",
