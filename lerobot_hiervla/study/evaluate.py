@@ -99,12 +99,12 @@ class Evaluator:
 
     def command(self, policy: str, ckpt: Path, task_id: int, out: Path, extra: list[str]) -> list[str]:
         n = self.s.image_size
+        # a sweep seed's job brings its own --seed
+        seed = [] if any(a.startswith("--seed=") for a in extra) else [f"--seed={self.s.seed}"]
         cmd = [bin_path("lerobot-eval"), f"--policy.path={ckpt}", "--policy.device=cpu", "--env.type=libero",
                f"--env.task={self.s.suite}", f"--env.task_ids=[{task_id}]", f"--env.observation_height={n}",
                f"--env.observation_width={n}", f"--eval.n_episodes={self.s.eval_episodes}", "--eval.batch_size=1",
-               f"--output_dir={out}", *EVAL_OVERRIDES.get(base_policy(policy), []), *extra]
-        if not any(a.startswith("--seed=") for a in extra):  # a sweep seed's job brings its own
-            cmd.insert(cmd.index(f"--output_dir={out}") + 1, f"--seed={self.s.seed}")
+               f"--output_dir={out}", *seed, *EVAL_OVERRIDES.get(base_policy(policy), []), *extra]
         if self.s.episode_length:
             cmd.append(f"--env.episode_length={self.s.episode_length}")
         return cmd

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from lerobot_hiervla.study.evaluate import eval_info
+from lerobot_hiervla.study.evaluate import eval_info, sweep_variant
 from lerobot_hiervla.study.protocol import NAS_SWEEP, Layout, Settings
 
 
@@ -77,7 +77,7 @@ def contact_sheet(layout: Layout, s: Settings, path: Path, n_frames: int = 6) ->
     the plain evaluation with each outcome, else (a checkpoint that fails nothing at `n_action_steps` 1) from
     its `n_action_steps` sweep, in the sweep's order; each row's title names the task and the setting."""
     picked = {}
-    for variant in ["hiervla", *(f"hiervla@nas{k}" for k in NAS_SWEEP[1:])]:
+    for variant in [sweep_variant(k) for k in NAS_SWEEP]:
         for t in s.task_ids:
             info = eval_info(layout, variant, t)
             if not info or not info.get("per_task"):

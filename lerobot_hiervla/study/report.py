@@ -175,7 +175,7 @@ def collect(s: Settings, layout: Layout, ledger: Ledger) -> dict:
                                   "every task yet")
     if "hiervla" in s.policies:
         for k in NAS_SWEEP:
-            r = res["policies"]["hiervla"]["eval"] if k == 1 else variant_results(layout, f"hiervla@nas{k}", s.task_ids)
+            r = res["policies"]["hiervla"]["eval"] if k == 1 else variant_results(layout, sweep_variant(k), s.task_ids)
             if r["episodes"]:
                 res["nas_sweep"][str(k)] = {"success_rate": r["success_rate"], "successes": r["successes"],
                                             "episodes": r["episodes"], "vlm_calls_per_episode": r["vlm_calls_per_episode"],
@@ -220,19 +220,21 @@ def sweep_at_more_seeds(s: Settings, layout: Layout, res: dict) -> None:
     """The n_action_steps sweep at each `--sweep-seeds` seed, and every row pooled over the seeds whose whole
     sweep is evaluated (the study's own seed included), so that each pooled row counts the same episodes."""
     full = len(s.task_ids) * s.eval_episodes
+
+    def whole(rows: dict) -> bool:  # every row of a sweep evaluated on every task
+        return all(rows.get(str(k), {}).get("episodes") == full for k in NAS_SWEEP)
+
     per_seed = {}
     for seed in s.sweep_seeds:
         rows = {str(k): variant_results(layout, sweep_variant(k, seed), s.task_ids) for k in NAS_SWEEP}
         per_seed[str(seed)] = {k: {"success_rate": r["success_rate"], "successes": r["successes"],
                                    "episodes": r["episodes"]} for k, r in rows.items() if r["episodes"]}
-        if any(r["episodes"] < full for r in rows.values()):
+        if not whole(per_seed[str(seed)]):
             res["not_run"].append(f"hiervla n_action_steps sweep at seed {seed}: not every row evaluated on every "
                                   "task yet, so it is not pooled")
     res["nas_sweep_seeds"] = per_seed
     main = res["nas_sweep"]
-    pooled_seeds = ([s.seed] if all(main.get(str(k), {}).get("episodes") == full for k in NAS_SWEEP) else []) + [
-        int(seed) for seed, rows in per_seed.items()
-        if all(rows.get(str(k), {}).get("episodes") == full for k in NAS_SWEEP)]
+    pooled_seeds = ([s.seed] if whole(main) else []) + [int(x) for x, rows in per_seed.items() if whole(rows)]
     if len(pooled_seeds) < 2:
         return
     res["nas_sweep_pooled"] = {"seeds": pooled_seeds, "rows": {}}
