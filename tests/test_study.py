@@ -570,7 +570,9 @@ def test_the_sweep_at_more_seeds_evaluates_every_row_again_and_pools_only_whole_
     assert any("sweep at seed 8: not every row" in x for x in res["not_run"])
     assert not any("sweep at seed 7" in x for x in res["not_run"])
     text = markdown(res, s, layout)
-    assert "| 1 | 100.0 | 4 | – | 50.0 | 100.0 | 75.0 (6/8) |" in text
+    # seed 8's row 1 has one task of two: its count, never a rate that reads as the whole row's
+    assert "| 1 | 100.0 | 4 | – | 50.0 | 2/2 so far (of 4) | 75.0 (6/8) |" in text
+    assert "| 2 | 100.0 | 4 | – | 50.0 | – | 75.0 (6/8) |" in text
     assert "highest row is 25.0 points above the lowest" in text
 
     for bad, why in ((dict(sweep_seeds=[0]), "other than the study's own"), (dict(sweep_seeds=[3, 3]), "distinct"),

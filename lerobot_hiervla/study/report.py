@@ -246,6 +246,16 @@ def sweep_at_more_seeds(s: Settings, layout: Layout, res: dict) -> None:
     res["nas_sweep_pooled"]["spread_points"] = round(100 * (max(rates) - min(rates)), 1)
 
 
+def seed_cell(row: dict | None, full: int) -> str:
+    """A row at an extra seed: its rate once every task is in; until then its count, so that a row evaluated on
+    some tasks only never reads as a whole row's rate."""
+    if not row:
+        return "–"
+    if row["episodes"] < full:
+        return f"{row['successes']}/{row['episodes']} so far (of {full})"
+    return pct(row["success_rate"])
+
+
 def sweep_table(res: dict) -> list[str]:
     """Table II: one column per evaluation seed, then the pooled rows when there are any."""
     seeds, pooled = list(res.get("nas_sweep_seeds", {})), res.get("nas_sweep_pooled")
@@ -253,11 +263,12 @@ def sweep_table(res: dict) -> list[str]:
     head = ["n_action_steps", f"success %{main_seed}", "episodes", "VLM calls / ep"] + [f"seed {x} %" for x in seeds]
     if pooled:
         head.append(f"pooled over seeds {', '.join(map(str, pooled['seeds']))}")
+    full = len(res["task_ids"]) * res["settings"]["eval_episodes"]
     lines = ["", "## HierVLA, executed low-level steps per chunk (Table II style)", "",
              "| " + " | ".join(head) + " |", "|" + "---:|" * len(head)]
     for k, r in res["nas_sweep"].items():
         cells = [k, pct(r["success_rate"]), str(r["episodes"]), str(r["vlm_calls_per_episode"] or "–")]
-        cells += [pct(res["nas_sweep_seeds"][x].get(k, {}).get("success_rate")) for x in seeds]
+        cells += [seed_cell(res["nas_sweep_seeds"][x].get(k), full) for x in seeds]
         if pooled:
             p = pooled["rows"][k]
             cells.append(f"{pct(p['success_rate'])} ({p['successes']}/{p['episodes']})")
