@@ -269,6 +269,44 @@ def test_policy_flags_reach_their_policy_and_cannot_change_once_trained(tmp_path
     check_and_store_settings(same_plus_act, layout)  # ACT and HierVLA are not trained yet: their flags may change
 
 
+def test_smolvla_is_built_from_the_study_vlm_in_float32_from_the_study_flags(tmp_path):
+    """SmolVLA gets the study VLM's architecture, built in float32 as every other policy trains: LeRobot
+    loads saved VLM weights in bf16 only, which CPUs without bf16 arithmetic multiply many times slower."""
+    import contextlib
+
+    import draccus
+    import torch
+    from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
+    from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
+    from lerobot.policies.smolvla.processor_smolvla import make_smolvla_pre_post_processors
+    from transformers import AutoConfig
+
+    from lerobot_hiervla.bench import baselines as B
+    from lerobot_hiervla.study.data import make_vlm
+    from lerobot_hiervla.study.protocol import Layout, Settings, train_flags
+
+    s = Settings(vlm_size="tiny")
+    layout = Layout(tmp_path / "wd")
+    make_vlm(s, layout, say=lambda *_: None)
+    flags = train_flags("smolvla", s, layout)
+    assert flags[0] == "--policy.type=smolvla"
+    cfg = draccus.parse(SmolVLAConfig, args=[f.replace("--policy.", "--", 1) for f in flags[1:]])
+    inputs, outputs = B.lerobot_features(image_size=64)
+    cfg.input_features, cfg.output_features = dict(inputs), dict(outputs)
+    with contextlib.redirect_stdout(None):
+        policy = SmolVLAPolicy(cfg)
+    assert {p.dtype for p in policy.parameters()} == {torch.float32}
+    text = policy.model.vlm_with_expert.get_vlm_model().text_model
+    folder = AutoConfig.from_pretrained(layout.vlm).text_config
+    assert (len(text.layers), text.config.hidden_size) == (folder.num_hidden_layers, folder.hidden_size)
+    pre, _ = make_smolvla_pre_post_processors(cfg, dataset_stats=B.dummy_stats(inputs, outputs))
+    batch = B.make_train_batches(1, inputs, outputs, 2, n_obs_steps=1, horizon=cfg.chunk_size)[0]
+    loss, _ = policy.forward(pre(batch))
+    loss.backward()
+    vision = policy.model.vlm_with_expert.get_vlm_model().vision_model
+    assert torch.isfinite(loss) and any(p.grad is not None and p.grad.abs().sum() > 0 for p in vision.parameters())
+
+
 def test_diffusion_policy_warms_its_learning_rate_up_within_a_budget_sized_run(tmp_path):
     """At the study's budget Diffusion Policy trains ~500 steps: under LeRobot's default 500-step warmup the
     rate would still be climbing at the last step (no cosine decay at all); the study's warmup reaches the set

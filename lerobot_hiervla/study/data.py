@@ -67,7 +67,8 @@ def small_smolvlm_config(vocab_size: int, image_token_id: int):
 
 
 def make_vlm(s: Settings, layout: Layout, say=print) -> None:
-    """The random-init VLM folder both HierVLA and SmolVLA start from (weights, tokenizer, image processor)."""
+    """The random-init VLM folder (weights, tokenizer, image processor): HierVLA loads its weights, SmolVLA
+    builds the same architecture from its config (LeRobot would load the weights in bf16 only)."""
     from lerobot_hiervla import vlm_factory
     from lerobot_hiervla.bench.baselines import ensure_vlm_folder
 

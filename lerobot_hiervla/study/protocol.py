@@ -206,15 +206,16 @@ CHANGES = {
          "with the average (training unchanged; its update costs ~14 ms of a ~0.5 s step here)"),
     ],
     "smolvla": [
-        ("--policy.vlm_model_name=<workdir>/vlm --policy.load_vlm_weights=true",
-         "the same small random-init VLM folder as HierVLA, same starting weights"),
+        ("--policy.vlm_model_name=<workdir>/vlm --policy.load_vlm_weights=false (LeRobot's default)",
+         "the same small VLM as HierVLA, built from the folder's config in float32 with its own random draw: "
+         "LeRobot loads saved VLM weights only in bf16, which makes a training step ~12x slower on a CPU "
+         "without bf16 arithmetic (Zen 3), and every other policy trains in float32"),
         ("--policy.train_expert_only=false --policy.freeze_vision_encoder=false",
          "SmolVLA freezes the whole VLM by default (pretrained features); a random VLM must be trained "
          "(LeRobot still freezes the LM head, the final norm and the last LM layer, which the expert never reads)"),
         ("--policy.num_vlm_layers=<all layers of the small VLM>", "the small VLM has fewer than the default 16"),
         ("--policy.resize_imgs_with_padding=[S,S] (S = the VLM's image size)", "the default 512 is SigLIP-500M's size"),
         (f"--policy.tokenizer_max_length={TOKENS}", "the byte-level tokenizer spends one token per character"),
-        ("VLM in bf16", "LeRobot loads the VLM in bf16 whenever load_vlm_weights=true (not a study choice)"),
     ],
     "act": [
         ("--policy.pretrained_backbone_weights=null", "offline: the ImageNet ResNet-18 weights cannot be downloaded"),
@@ -274,7 +275,7 @@ def _study_flags(policy: str, settings: Settings, layout: Layout) -> list[str]:
         return ["--policy.type=hiervla", f"--policy.vlm_model_name={layout.vlm}", "--policy.load_vlm_weights=true",
                 f"--policy.num_vlm_layers={n_layers}", *size, *ABLATIONS.get(policy, []), *common]
     if kind == "smolvla":
-        return ["--policy.type=smolvla", f"--policy.vlm_model_name={layout.vlm}", "--policy.load_vlm_weights=true",
+        return ["--policy.type=smolvla", f"--policy.vlm_model_name={layout.vlm}", "--policy.load_vlm_weights=false",
                 "--policy.train_expert_only=false", "--policy.freeze_vision_encoder=false",
                 f"--policy.num_vlm_layers={n_layers}", f"--policy.resize_imgs_with_padding=[{vlm_px},{vlm_px}]",
                 f"--policy.tokenizer_max_length={TOKENS}", *common]
